@@ -1,0 +1,1 @@
+"""coopmpc: NMPC for cooperative manipulation."""

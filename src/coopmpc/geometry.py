@@ -1,0 +1,171 @@
+"""Rotations, x-y-z Euler angles and their rate Jacobian, skew matrices, ellipsoids.
+
+Every function here accepts CasADi symbols (SX/MX) or numbers alike and returns a
+CasADi expression (a ``DM`` for numeric input). The convention is the paper's
+(section 2): ``eta = [phi, theta, psi]`` are x-y-z Euler angles, so that
+``R(eta) = Rx(phi) Ry(theta) Rz(psi)`` and the world-frame angular velocity is
+``omega = J(eta) eta_dot`` with ``J`` the representation Jacobian below.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+Expr = ca.SX | ca.MX | ca.DM
+
+
+def skew(a: Expr) -> Expr:
+    """Skew-symmetric matrix S(a) with S(a) b = a x b (paper, section 2)."""
+    a = ca.vec(a) if not isinstance(a, (list, tuple, np.ndarray)) else ca.DM(a)
+    return ca.vertcat(
+        ca.horzcat(0, -a[2], a[1]),
+        ca.horzcat(a[2], 0, -a[0]),
+        ca.horzcat(-a[1], a[0], 0),
+    )
+
+
+def vee(s: Expr) -> Expr:
+    """Inverse of :func:`skew` for the skew part of a 3x3 matrix."""
+    return 0.5 * ca.vertcat(s[2, 1] - s[1, 2], s[0, 2] - s[2, 0], s[1, 0] - s[0, 1])
+
+
+def rot_x(a: Expr) -> Expr:
+    """Rotation about the x axis by angle a."""
+    c, s = ca.cos(a), ca.sin(a)
+    return ca.vertcat(ca.horzcat(1, 0, 0), ca.horzcat(0, c, -s), ca.horzcat(0, s, c))
+
+
+def rot_y(a: Expr) -> Expr:
+    """Rotation about the y axis by angle a."""
+    c, s = ca.cos(a), ca.sin(a)
+    return ca.vertcat(ca.horzcat(c, 0, s), ca.horzcat(0, 1, 0), ca.horzcat(-s, 0, c))
+
+
+def rot_z(a: Expr) -> Expr:
+    """Rotation about the z axis by angle a."""
+    c, s = ca.cos(a), ca.sin(a)
+    return ca.vertcat(ca.horzcat(c, -s, 0), ca.horzcat(s, c, 0), ca.horzcat(0, 0, 1))
+
+
+def rot_axis(axis: np.ndarray, a: Expr) -> Expr:
+    """Rotation by angle a about a fixed unit axis (Rodrigues' formula)."""
+    k = np.asarray(axis, dtype=float)
+    k = k / np.linalg.norm(k)
+    K = ca.DM(
+        [[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]]
+    )
+    return ca.DM.eye(3) + ca.sin(a) * K + (1 - ca.cos(a)) * (K @ K)
+
+
+def euler_to_rotation(eta: Expr) -> Expr:
+    """R(eta) = Rx(phi) Ry(theta) Rz(psi) for x-y-z Euler angles eta."""
+    return rot_x(eta[0]) @ rot_y(eta[1]) @ rot_z(eta[2])
+
+
+def rotation_to_euler(R: Expr) -> Expr:
+    """x-y-z Euler angles of a rotation matrix (inverse of :func:`euler_to_rotation`).
+
+    theta is returned in [-pi/2, pi/2]; phi and psi in (-pi, pi].
+    """
+    theta = ca.asin(ca.fmin(ca.fmax(R[0, 2], -1), 1))
+    phi = ca.atan2(-R[1, 2], R[2, 2])
+    psi = ca.atan2(-R[0, 1], R[0, 0])
+    return ca.vertcat(phi, theta, psi)
+
+
+def rpy_to_rotation(rpy: Expr) -> Expr:
+    """URDF fixed-axis roll-pitch-yaw: R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    return rot_z(rpy[2]) @ rot_y(rpy[1]) @ rot_x(rpy[0])
+
+
+def euler_rate_jacobian(eta: Expr) -> Expr:
+    """Representation Jacobian J(eta): omega = J(eta) eta_dot (paper's J_B, J_{O_r,theta}).
+
+    Singular at theta = +-pi/2 (det J = cos(theta)).
+    """
+    phi, theta = eta[0], eta[1]
+    return ca.vertcat(
+        ca.horzcat(1, 0, ca.sin(theta)),
+        ca.horzcat(0, ca.cos(phi), -ca.cos(theta) * ca.sin(phi)),
+        ca.horzcat(0, ca.sin(phi), ca.cos(theta) * ca.cos(phi)),
+    )
+
+
+def rotation_error(R_actual: Expr, R_target: Expr) -> Expr:
+    """World-frame rotation error vector; zero iff the rotations agree (for angles < pi).
+
+    Equals sin(angle) * axis of R_actual R_target^T, a smooth residual.
+    """
+    return vee(R_actual @ R_target.T)
+
+
+def ellipsoid_in_frame(
+    p_frame: Expr, R_frame: Expr, center_local: np.ndarray, shape_local: np.ndarray
+) -> tuple[Expr, Expr]:
+    """Ellipsoid {p : (p - c)^T P (p - c) <= 1} rigidly attached to a moving frame.
+
+    ``center_local`` and ``shape_local`` (the matrix P) are given in the frame;
+    returns the world centre c = p + R c_local and shape P = R P_local R^T.
+    """
+    c = p_frame + R_frame @ ca.DM(center_local)
+    P = R_frame @ ca.DM(shape_local) @ R_frame.T
+    return c, P
+
+
+def ellipsoid_shape(semi_axes: np.ndarray, rotation: np.ndarray | None = None) -> np.ndarray:
+    """Shape matrix P of an ellipsoid with the given semi-axes (eigenvalues beta^-2)."""
+    R = np.eye(3) if rotation is None else np.asarray(rotation, dtype=float)
+    return R @ np.diag(1.0 / np.asarray(semi_axes, dtype=float) ** 2) @ R.T
+
+
+def ellipsoid_signed_distance(
+    c_a: np.ndarray,
+    P_a: np.ndarray,
+    c_b: np.ndarray,
+    P_b: np.ndarray,
+    iterations: int = 400,
+) -> np.ndarray:
+    """Signed Euclidean distance between ellipsoids, batched over leading axes (NumPy).
+
+    Uses the support-function dual: for convex bodies A, B,
+    ``d = max_{|u|=1} u^T (c_b - c_a) - h_A(u) - h_B(-u)`` with
+    ``h(u) = sqrt(u^T P^{-1} u)``. For disjoint bodies this is the exact distance;
+    for overlapping bodies it is minus the penetration depth (the shortest
+    translation that separates them). Solved by projected gradient ascent on the
+    unit sphere from the centre-to-centre direction and its three axis-aligned
+    alternatives, keeping the best.
+    """
+    c_a, c_b = np.asarray(c_a, float), np.asarray(c_b, float)
+    Q_a = np.linalg.inv(np.asarray(P_a, float))
+    Q_b = np.linalg.inv(np.asarray(P_b, float))
+    d = c_b - c_a
+    step = 0.5 / np.maximum(
+        np.sqrt(np.linalg.eigvalsh(Q_a)[..., -1]) + np.sqrt(np.linalg.eigvalsh(Q_b)[..., -1]),
+        1e-12,
+    )
+
+    def value_grad(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        qa = np.einsum("...ij,...j->...i", Q_a, u)
+        qb = np.einsum("...ij,...j->...i", Q_b, u)
+        ha = np.sqrt(np.maximum(np.einsum("...i,...i->...", u, qa), 1e-300))
+        hb = np.sqrt(np.maximum(np.einsum("...i,...i->...", u, qb), 1e-300))
+        val = np.einsum("...i,...i->...", u, d) - ha - hb
+        grad = d - qa / ha[..., None] - qb / hb[..., None]
+        return val, grad
+
+    norm = np.linalg.norm(d, axis=-1, keepdims=True)
+    starts = [np.where(norm > 1e-12, d / np.maximum(norm, 1e-300), np.array([1.0, 0, 0]))]
+    starts += [np.broadcast_to(np.eye(3)[k], d.shape) * np.where(
+        np.einsum("...i,i->...", d, np.eye(3)[k])[..., None] >= 0, 1.0, -1.0) for k in range(3)]
+    best = None
+    for u in starts:
+        u = np.array(u, dtype=float)
+        for _ in range(iterations):
+            _, g = value_grad(u)
+            g_t = g - np.einsum("...i,...i->...", g, u)[..., None] * u
+            u = u + step[..., None] * g_t
+            u /= np.linalg.norm(u, axis=-1, keepdims=True)
+        val, _ = value_grad(u)
+        best = val if best is None else np.maximum(best, val)
+    return best

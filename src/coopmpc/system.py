@@ -1,0 +1,329 @@
+"""The coupled closed-chain system of N agents rigidly grasping one object (section 3.1.3).
+
+State ``x = [x_O, v_O, q]`` and input ``u = [u_1 .. u_N]`` of eq. (main_system).
+The object's task coordinates are a selection of ``[x, y, z, phi, theta, psi]``
+(velocities ``[vx, vy, vz, wx, wy, wz]``): the full 6-DOF case selects all six, the
+paper's planar scenarios select ``[x, y, z, phi]``. Every quantity is computed in
+6-D and then restricted by the selection matrix S, so both cases share one code path.
+A selection is exact when the unselected coordinates stay zero: any subset of
+translations with no, one, or all three rotations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from coopmpc.geometry import (
+    ellipsoid_in_frame,
+    euler_to_rotation,
+    rotation_error,
+    rotation_to_euler,
+    skew,
+)
+from coopmpc.object import (
+    Body,
+    RigidObject,
+    object_dynamics,
+    object_ellipsoid,
+    object_energy,
+    object_representation_jacobian,
+)
+from coopmpc.robots import (
+    Chain,
+    forward_kinematics,
+    geometric_jacobian,
+    joint_space_dynamics,
+    potential_energy,
+    task_space_dynamics,
+    time_derivative,
+)
+
+POSE_COORDS = ("x", "y", "z", "phi", "theta", "psi")
+VELOCITY_COORDS = ("vx", "vy", "vz", "wx", "wy", "wz")
+
+
+@dataclass(frozen=True)
+class Agent:
+    """One robotic agent: its kinematic chain and bounding ellipsoid A_i(q_i)."""
+
+    name: str
+    chain: Chain
+    body: Body
+
+
+@dataclass(frozen=True)
+class Grasp:
+    """Pose of the end-effector frame E_i in the object frame O (constant: rigid grasp)."""
+
+    xyz: tuple[float, float, float]
+    euler: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """R^O_{E_i}."""
+        return np.array(euler_to_rotation(ca.DM(self.euler)))
+
+
+def selection_matrix(task: tuple[str, ...]) -> np.ndarray:
+    """S (m x 6) picking the task coordinates out of [x, y, z, phi, theta, psi]."""
+    unknown = [c for c in task if c not in POSE_COORDS]
+    if unknown:
+        raise ValueError(f"task coordinates {unknown} unknown; choose from {list(POSE_COORDS)}")
+    if [c for c in POSE_COORDS if c in task] != list(task):
+        raise ValueError(f"task coordinates {list(task)} must follow the order {list(POSE_COORDS)}")
+    n_rot = sum(c in task for c in POSE_COORDS[3:])
+    if n_rot == 2:
+        raise ValueError(
+            f"task coordinates {list(task)} select two of three rotations: that motion is not "
+            "closed under rotation; select none, one, or all of phi, theta, psi"
+        )
+    return np.eye(6)[[POSE_COORDS.index(c) for c in task]]
+
+
+def object_to_agent_jacobian(p_O_from_E: ca.SX) -> ca.SX:
+    """J_{O_i}: v_i = J_{O_i} v_O with p_O_from_E = p_O - p_{E_i} (eq. object-end-effector jacobian)."""
+    return ca.blockcat([[ca.DM.eye(3), skew(p_O_from_E)], [ca.DM.zeros(3, 3), ca.DM.eye(3)]])
+
+
+def grasp_matrix(object_jacobians: list[ca.SX]) -> ca.SX:
+    """G = [J_{O_1}; ...; J_{O_N}] (eq. grasp matrix): lambda_O = G^T lambda_bar."""
+    return ca.vertcat(*object_jacobians)
+
+
+class System:
+    """The coupled model: symbols, expressions and numeric CasADi functions, built once.
+
+    Attributes holding CasADi functions (all callable on numbers or symbols):
+    ``f(x, u)``, ``coupled(x) -> (M~, C~, g~, G)``, ``energy(x)``, ``ee_pose(q)``,
+    ``grasp_residual(x)``, ``bodies(x)``, ``manipulability(q)``, ``qdot(x)``,
+    ``agent_terms[i](q_i, qdot_i)``.
+    """
+
+    def __init__(
+        self,
+        obj: RigidObject,
+        agents: list[Agent],
+        grasps: list[Grasp],
+        task: tuple[str, ...] = POSE_COORDS,
+    ) -> None:
+        if len(agents) != len(grasps):
+            raise ValueError(f"{len(agents)} agents but {len(grasps)} grasps: give one grasp per agent")
+        self.object = obj
+        self.agents = list(agents)
+        self.grasps = list(grasps)
+        self.task = tuple(task)
+        self.S = selection_matrix(self.task)
+        m = self.m = len(self.task)
+        self.n_agents = len(agents)
+        self.nq_agent = [a.chain.nq for a in agents]
+        for a in agents:
+            if a.chain.nq != m:
+                raise ValueError(
+                    f"agent '{a.name}' has {a.chain.nq} joint coordinates but the object has {m} task "
+                    f"coordinates {list(self.task)}: the paper's model needs a square agent Jacobian"
+                )
+        self.nq = sum(self.nq_agent)
+        self.nx = 2 * m + self.nq
+        self.nu = m * self.n_agents
+        self.q_slices = []
+        start = 0
+        for n in self.nq_agent:
+            self.q_slices.append(slice(start, start + n))
+            start += n
+        self._build()
+
+    # ------------------------------------------------------------------ layout
+    @property
+    def state_names(self) -> list[str]:
+        """Names of the entries of x."""
+        vel = [VELOCITY_COORDS[POSE_COORDS.index(c)] for c in self.task]
+        names = [f"object.{c}" for c in self.task] + [f"object.{c}" for c in vel]
+        for a in self.agents:
+            names += [f"{a.name}.{j}" for j in a.chain.joint_names]
+        return names
+
+    @property
+    def input_names(self) -> list[str]:
+        """Names of the entries of u: the task-space wrench of each agent."""
+        wrench = ("fx", "fy", "fz", "mx", "my", "mz")
+        return [f"{a.name}.{wrench[POSE_COORDS.index(c)]}" for a in self.agents for c in self.task]
+
+    def split(self, x: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
+        """(x_O, v_O, q) of a state."""
+        m = self.m
+        return x[:m], x[m : 2 * m], x[2 * m :]
+
+    def full_pose(self, x_O: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """(p_O, eta_O) as 3-vectors, with zeros for unselected coordinates."""
+        pose = ca.DM(self.S.T) @ x_O
+        return pose[:3], pose[3:]
+
+    def _sym(self, name: str, n: int) -> ca.SX:
+        return ca.SX.sym(name, n)
+
+    # ------------------------------------------------------------------ build
+    def _build(self) -> None:
+        m, S = self.m, ca.DM(self.S)
+        x = self._sym("x", self.nx)
+        u = self._sym("u", self.nu)
+        x_O, v_O, q = self.split(x)
+        p_O, eta_O = self.full_pose(x_O)
+        R_O = euler_to_rotation(eta_O)
+        v6 = ca.DM(self.S.T) @ v_O
+        self.agent_terms = []
+        for i, agent in enumerate(self.agents):
+            qi, dqi = self._sym(f"q{i}", agent.chain.nq), self._sym(f"dq{i}", agent.chain.nq)
+            fr = forward_kinematics(agent.chain, qi)["ee"]
+            J = S @ geometric_jacobian(fr, fr.p, agent.chain.nq)
+            J_dot = time_derivative(J, qi, dqi)
+            B, N, g_q = joint_space_dynamics(agent.chain, qi, dqi)
+            M, C, g = task_space_dynamics(J, J_dot, B, N, g_q)
+            grasp = self.grasps[i]
+            p_O_from_E = -fr.R @ ca.DM(grasp.rotation.T @ np.array(grasp.xyz))
+            J_O = S @ object_to_agent_jacobian(p_O_from_E) @ S.T
+            J_O_dot = time_derivative(J_O, qi, dqi)
+            self.agent_terms.append(
+                ca.Function(
+                    f"agent_{i}",
+                    [qi, dqi],
+                    [J, J_dot, B, N, g_q, M, C, g, J_O, J_O_dot, fr.p, fr.R],
+                    ["q", "qdot"],
+                    ["J", "J_dot", "B", "N", "g_q", "M", "C", "g", "J_O", "J_O_dot", "p_E", "R_E"],
+                )
+            )
+        # coupled terms along the state (qdot_i from f_3)
+        Gs, G_dots, Ms, Cs, gs, qdots, p_Es, R_Es = [], [], [], [], [], [], [], []
+        energy = 0
+        residuals, bodies_c, bodies_P, bodies_Q, manip = [], [], [], [], []
+        for i, agent in enumerate(self.agents):
+            qi = q[self.q_slices[i]]
+            J, _, _, _, _, _, _, _, J_O, _, p_E, R_E = self.agent_terms[i](qi, ca.DM.zeros(agent.chain.nq))
+            dqi = ca.solve(J, J_O @ v_O)  # f_3: qdot_i = J_i^-1 J_{O_i} v_O
+            J, J_dot, B, N, g_q, M, C, g, J_O, J_O_dot, p_E, R_E = self.agent_terms[i](qi, dqi)
+            Gs.append(J_O)
+            G_dots.append(J_O_dot)
+            Ms.append(M)
+            Cs.append(C)
+            gs.append(g)
+            qdots.append(dqi)
+            p_Es.append(p_E)
+            R_Es.append(R_E)
+            energy += 0.5 * dqi.T @ B @ dqi + potential_energy(agent.chain, qi)
+            grasp = self.grasps[i]
+            residuals.append(
+                ca.vertcat(
+                    p_E - (p_O + R_O @ ca.DM(grasp.xyz)),
+                    rotation_error(R_E, R_O @ ca.DM(grasp.rotation)),
+                )
+            )
+            frames = forward_kinematics(agent.chain, qi)
+            fb = frames[agent.body.frame]
+            c, P = ellipsoid_in_frame(fb.p, fb.R, agent.body.center, agent.body.shape)
+            bodies_c.append(c)
+            bodies_P.append(P)
+            bodies_Q.append(fb.R @ ca.DM(np.linalg.inv(agent.body.shape)) @ fb.R.T)
+            manip.append(ca.det(J.T @ J))
+        c, P = object_ellipsoid(self.object, p_O, eta_O)
+        bodies_c.append(c)
+        bodies_P.append(P)
+        bodies_Q.append(R_O @ ca.DM(np.linalg.inv(self.object.body.shape)) @ R_O.T)
+        G = grasp_matrix(Gs)
+        G_dot = grasp_matrix(G_dots)
+        M_bar, C_bar, g_bar = ca.diagcat(*Ms), ca.diagcat(*Cs), ca.vertcat(*gs)
+        M_O6, C_O6, g_O6 = object_dynamics(self.object, eta_O, v6[3:])
+        M_O, C_O, g_O = S @ M_O6 @ S.T, S @ C_O6 @ S.T, S @ g_O6
+        M_t = M_O + G.T @ M_bar @ G  # eq. coupled terms_M
+        C_t = C_O + G.T @ M_bar @ G_dot + G.T @ C_bar @ G
+        g_t = g_O + G.T @ g_bar
+        J_Or = S @ object_representation_jacobian(eta_O) @ S.T
+        f1 = ca.solve(J_Or, v_O)
+        f2 = ca.solve(M_t, G.T @ u - C_t @ v_O - g_t)
+        f3 = ca.vertcat(*qdots)
+        energy += object_energy(self.object, p_O, eta_O, v6)
+        self.x_sym, self.u_sym = x, u
+        self.f_expr = ca.vertcat(f1, f2, f3)
+        self.f = ca.Function("f", [x, u], [self.f_expr], ["x", "u"], ["xdot"])
+        self.coupled = ca.Function(
+            "coupled", [x], [M_t, C_t, g_t, G, G_dot], ["x"], ["M", "C", "g", "G", "G_dot"]
+        )
+        self.energy = ca.Function("energy", [x], [energy], ["x"], ["E"])
+        self.qdot = ca.Function("qdot", [x], [f3], ["x"], ["qdot"])
+        self.grasp_residual = ca.Function("grasp_residual", [x], [ca.vertcat(*residuals)], ["x"], ["r"])
+        ee = [ca.vertcat(p, rotation_to_euler(R)) for p, R in zip(p_Es, R_Es)]
+        self.ee_pose = ca.Function("ee_pose", [q], [ca.horzcat(*ee).T], ["q"], ["pose"])
+        self.bodies = ca.Function(
+            "bodies",
+            [x],
+            [ca.horzcat(*bodies_c).T, ca.vertcat(*bodies_P), ca.vertcat(*bodies_Q)],
+            ["x"],
+            ["center", "shape", "shape_inv"],
+        )
+        self.body_expr = (bodies_c, bodies_Q)
+        self.manipulability = ca.Function("manipulability", [q], [ca.vertcat(*manip)], ["q"], ["det_JtJ"])
+        self._ik = []
+        for i, agent in enumerate(self.agents):
+            qi = ca.SX.sym("q", agent.chain.nq)
+            xo = ca.SX.sym("xO", m)
+            pO, etaO = self.full_pose(xo)
+            RO = euler_to_rotation(etaO)
+            fr = forward_kinematics(agent.chain, qi)["ee"]
+            grasp = self.grasps[i]
+            r = ca.vertcat(
+                fr.p - (pO + RO @ ca.DM(grasp.xyz)),
+                rotation_error(fr.R, RO @ ca.DM(grasp.rotation)),
+            )
+            self._ik.append(ca.Function(f"ik_{i}", [xo, qi], [r, ca.jacobian(r, qi)]))
+
+    # ------------------------------------------------------------------ numeric helpers
+    @property
+    def n_bodies(self) -> int:
+        """Collision bodies: one per agent, then the object."""
+        return self.n_agents + 1
+
+    def body_names(self) -> list[str]:
+        """Names of the collision bodies, agents first."""
+        return [a.name for a in self.agents] + ["object"]
+
+    def state(self, x_O: np.ndarray, v_O: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Stack x = [x_O, v_O, q]."""
+        return np.concatenate([np.ravel(x_O), np.ravel(v_O), np.ravel(q)]).astype(float)
+
+    def inverse_kinematics(
+        self, x_O: np.ndarray, q_guess: np.ndarray, tol: float = 1e-12, max_iter: int = 200
+    ) -> tuple[np.ndarray, float]:
+        """Joints q that hold the object at pose x_O under the grasps (coupled kinematics).
+
+        Levenberg-Marquardt on the grasp residual of each agent from ``q_guess``.
+        Returns ``(q, residual_norm)``; the caller decides whether the residual is small enough.
+        """
+        q = np.array(q_guess, dtype=float).copy()
+        worst = 0.0
+        for i, fn in enumerate(self._ik):
+            qi = q[self.q_slices[i]]
+            lam = 1e-6
+            for _ in range(max_iter):
+                r, Jr = (np.array(v) for v in fn(x_O, qi))
+                r = r.ravel()
+                if r @ r < tol**2:
+                    break
+                step = np.linalg.solve(Jr.T @ Jr + lam * np.eye(len(qi)), -Jr.T @ r)
+                r_new = np.array(fn(x_O, qi + step)[0]).ravel()
+                if r_new @ r_new < r @ r:
+                    qi, lam = qi + step, max(lam / 10, 1e-12)
+                else:
+                    lam *= 10
+            q[self.q_slices[i]] = qi
+            worst = max(worst, float(np.linalg.norm(np.array(fn(x_O, qi)[0]))))
+        return q, worst
+
+    def holding_wrench(self, x: np.ndarray) -> np.ndarray:
+        """u_des: the minimum-norm wrench with G^T u = g~ that holds the state at rest.
+
+        Load sharing: of all u with G^T u = g~ (the null space of G^T is the internal
+        forces), the one of least Euclidean norm, u = G (G^T G)^-1 g~.
+        """
+        _, _, g_t, G, _ = (np.array(v) for v in self.coupled(x))
+        return (G @ np.linalg.solve(G.T @ G, g_t)).ravel()
