@@ -27,6 +27,9 @@ if TYPE_CHECKING:
     from coopmpc.system import System
 
 
+COLLISION_KINDS = ("agent-obstacle", "object-obstacle", "agent-agent")
+
+
 def minkowski_outer_shape(Q_a: ca.SX, Q_b: ca.SX, ratio: float) -> ca.SX:
     """Q of an ellipsoid containing E(0, Q_a) + E(0, Q_b); ratio = p > 0."""
     return (1 + 1 / ratio) * Q_a + (1 + ratio) * Q_b

@@ -134,7 +134,10 @@ def ellipsoid_signed_distance(
     for overlapping bodies it is minus the penetration depth (the shortest
     translation that separates them). Solved by projected gradient ascent on the
     unit sphere from the centre-to-centre direction and its three axis-aligned
-    alternatives, keeping the best.
+    alternatives, keeping the best. The step is adapted per problem (grown after an
+    ascent step, halved and the step rejected otherwise): a fixed step oscillates
+    without converging for elongated ellipsoids, whose support function is sharply
+    curved near their thin directions.
     """
     c_a, c_b = np.asarray(c_a, float), np.asarray(c_b, float)
     Q_a = np.linalg.inv(np.asarray(P_a, float))
@@ -161,11 +164,17 @@ def ellipsoid_signed_distance(
     best = None
     for u in starts:
         u = np.array(u, dtype=float)
+        t = np.array(step, dtype=float)
+        val, g = value_grad(u)
         for _ in range(iterations):
-            _, g = value_grad(u)
             g_t = g - np.einsum("...i,...i->...", g, u)[..., None] * u
-            u = u + step[..., None] * g_t
-            u /= np.linalg.norm(u, axis=-1, keepdims=True)
-        val, _ = value_grad(u)
+            u_new = u + t[..., None] * g_t
+            u_new /= np.linalg.norm(u_new, axis=-1, keepdims=True)
+            val_new, g_new = value_grad(u_new)
+            up = val_new >= val
+            u = np.where(up[..., None], u_new, u)
+            val = np.where(up, val_new, val)
+            g = np.where(up[..., None], g_new, g)
+            t = np.where(up, np.minimum(1.5 * t, 1e6 * step), 0.5 * t)
         best = val if best is None else np.maximum(best, val)
     return best

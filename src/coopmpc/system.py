@@ -197,12 +197,20 @@ class System:
         # coupled terms along the state (qdot_i from f_3)
         Gs, G_dots, Ms, Cs, gs, qdots, p_Es, R_Es = [], [], [], [], [], [], [], []
         energy = 0
+        M_eff, c_eff, g_eff, Gt_u = 0, 0, 0, 0
         residuals, bodies_c, bodies_P, bodies_Q, manip = [], [], [], [], []
         for i, agent in enumerate(self.agents):
             qi = q[self.q_slices[i]]
             J, _, _, _, _, _, _, _, J_O, _, p_E, R_E = self.agent_terms[i](qi, ca.DM.zeros(agent.chain.nq))
             dqi = ca.solve(J, J_O @ v_O)  # f_3: qdot_i = J_i^-1 J_{O_i} v_O
             J, J_dot, B, N, g_q, M, C, g, J_O, J_O_dot, p_E, R_E = self.agent_terms[i](qi, dqi)
+            # The same coupled terms through H_i = J_i^-1 J_{O_i} (qdot_i = H_i v_O): since
+            # G^T M_bar G = sum H_i^T B_i H_i etc., f_2 needs no task-space inverses.
+            H = ca.solve(J, J_O)
+            M_eff += H.T @ B @ H
+            c_eff += H.T @ (B @ ca.jtimes(H @ v_O, qi, dqi) + N @ dqi)
+            g_eff += H.T @ g_q
+            Gt_u += J_O.T @ u[i * m : (i + 1) * m]
             Gs.append(J_O)
             G_dots.append(J_O_dot)
             Ms.append(M)
@@ -240,7 +248,7 @@ class System:
         g_t = g_O + G.T @ g_bar
         J_Or = S @ object_representation_jacobian(eta_O) @ S.T
         f1 = ca.solve(J_Or, v_O)
-        f2 = ca.solve(M_t, G.T @ u - C_t @ v_O - g_t)
+        f2 = ca.solve(M_O + M_eff, Gt_u - C_O @ v_O - c_eff - g_O - g_eff)
         f3 = ca.vertcat(*qdots)
         energy += object_energy(self.object, p_O, eta_O, v6)
         self.x_sym, self.u_sym = x, u

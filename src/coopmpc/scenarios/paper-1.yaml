@@ -77,4 +77,5 @@ controller:
   duration: 80
   rk_substeps: 2
   input_set: box
+  collision_decay: 0.1
   weights: {Q: 10, R: 2, P: riccati, input_cost: offset}

@@ -76,4 +76,5 @@ controller:
   duration: 100
   rk_substeps: 2
   input_set: box
+  collision_decay: 0.1
   weights: {Q: 0.5, R: 0.5, P: riccati, input_cost: offset}

@@ -1,0 +1,70 @@
+"""The sampled-data NMPC loop of eq. (control_input_star).
+
+At each sampling time t_i: take x(t_i), solve the OCP warm-started from the shifted
+previous solution, and apply the first input over [t_i, t_i + h). If the solver
+fails, exceeds its time limit, or returns a non-finite input, apply the previous
+plan shifted by one interval, the admissible input u-bar of the paper's feasibility
+proof (Appendix C), and record a fallback. The controller never raises on a failed
+solve and never returns a non-finite input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from coopmpc.ocp import OptimalControlProblem
+from coopmpc.solvers import Backend
+
+
+@dataclass
+class StepInfo:
+    """What happened at one sampling time."""
+
+    u: np.ndarray
+    status: str
+    success: bool
+    fallback: bool
+    solve_time: float
+    iterations: int
+    objective: float
+
+
+class Controller:
+    """NMPC controller: a plain object with a ``step(x) -> StepInfo``."""
+
+    def __init__(self, ocp: OptimalControlProblem, backend: Backend) -> None:
+        self.ocp = ocp
+        self.backend = backend
+        self.plan: np.ndarray | None = None  # last admissible w
+        self.lam: np.ndarray | None = None
+        self.plan_age = 0  # samples since the plan was computed (its input index now)
+
+    def _fallback_input(self) -> np.ndarray:
+        """u-bar: the last plan's input for the current interval (its last input once exhausted)."""
+        if self.plan is None:
+            lo, hi = self.ocp.lbw[self.ocp.layout.u_index(0)], self.ocp.ubw[self.ocp.layout.u_index(0)]
+            return np.clip(self.ocp.u_hold, lo, hi)
+        _, U = self.ocp.layout.unpack(self.plan)
+        return U[min(self.plan_age, len(U) - 1)]
+
+    def step(self, x: np.ndarray) -> StepInfo:
+        """Compute the input to apply over the next sampling period from the measured state."""
+        ocp = self.ocp
+        lam = None
+        if self.plan is None:
+            guess = ocp.initial_guess(x)
+        else:
+            self.plan_age += 1
+            guess = self.plan
+            for _ in range(self.plan_age):
+                guess = ocp.shifted_guess(guess, x)
+            lam = self.lam if self.plan_age == 1 else None
+        sol = self.backend.solve(x, guess, lam)
+        u = ocp.layout.unpack(sol.w)[1][0]
+        if sol.success and np.all(np.isfinite(u)):
+            self.plan, self.lam, self.plan_age = sol.w, sol.lam_g, 0
+            return StepInfo(u, sol.status, True, False, sol.solve_time, sol.iterations, sol.objective)
+        u = self._fallback_input()
+        return StepInfo(u, sol.status, False, True, sol.solve_time, sol.iterations, sol.objective)

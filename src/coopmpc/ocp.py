@@ -1,0 +1,241 @@
+"""The finite-horizon optimal control problem of eqs. (mpc_minimazation)-(mpc_terminal_set).
+
+Transcription: direct multiple shooting over ``N = T_p / h`` intervals, inputs
+piecewise constant over each sampling period, an explicit Runge-Kutta (RK4)
+integrator with ``rk_substeps`` substeps per interval for the predictions.
+Decision variables are ordered stage by stage, ``w = [x_0, u_0, x_1, u_1, ..., x_N]``,
+and the constraints likewise (``x_0 - x(t_i)``, then per stage the gap
+``x_{k+1} - F(x_k, u_k)`` and the path constraints of ``x_{k+1}``), the layout that
+structure-exploiting solvers expect.
+
+Cost: ``h * sum_k F(e_k, u_k) + V(e_N)`` with the running cost of eq.
+(terminal_cost) ``F = e^T Q e + (u - u_ref)^T R (u - u_ref)``; ``u_ref`` is the
+holding wrench ``u_des`` (``input_cost: offset``) or zero (``absolute``, the paper as
+printed).
+
+Collision constraints: with ``collision_decay: gamma`` the separation h of every
+collision pair must satisfy ``h(x_{k+1}) >= (1 - gamma) h(x_k)`` along the horizon,
+from the measured state on (a discrete-time control barrier function, as in Zeng,
+Zhang and Sreenath, "Safety-critical MPC with discrete-time control barrier
+functions", 2021). It implies ``h >= 0`` at every node and limits the speed of
+approach to an obstacle to what the short horizon can still brake; without it
+(``null``) the plain ``h(x_k) >= 0`` of the paper is used. ``V = e^T P e`` with P either the discrete Riccati matrix of the system
+linearised at the goal (``P: riccati``, see :func:`riccati_terminal_weight`), or as
+given.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.linalg
+
+from coopmpc.constraints import COLLISION_KINDS, ConstraintSet, input_constraints, state_constraints
+from coopmpc.scenario import Scenario
+from coopmpc.system import System
+
+
+def rk4_step(f: ca.Function, h: float, substeps: int) -> ca.Function:
+    """F(x, u): the state after h under constant u, by ``substeps`` RK4 steps."""
+    x = ca.SX.sym("x", f.size1_in(0))
+    u = ca.SX.sym("u", f.size1_in(1))
+    dt = h / substeps
+    xk = x
+    for _ in range(substeps):
+        k1 = f(xk, u)
+        k2 = f(xk + dt / 2 * k1, u)
+        k3 = f(xk + dt / 2 * k2, u)
+        k4 = f(xk + dt * k3, u)
+        xk = xk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("F", [x, u], [xk], ["x", "u"], ["x_next"])
+
+
+def _diag(value: float | list[float], size: int) -> np.ndarray:
+    return np.diag(np.full(size, float(value)) if np.isscalar(value) else np.asarray(value, float))
+
+
+def minimal_coordinates(system: System, x_des: np.ndarray) -> np.ndarray:
+    """T (nx x 2m): state perturbations tangent to the grasp constraint, dx = T dz, z = (x_O, v_O).
+
+    Under the rigid grasp q is a function of x_O, with dq = K dx_O and
+    K = (dq/dt)/(dv_O) (dv_O/dx_O_dot) = (df_3/dv_O) J_Or at the goal.
+    """
+    m = system.m
+    A = np.array(ca.Function("A", [system.x_sym, system.u_sym],
+                             [ca.jacobian(system.f_expr, system.x_sym)])(x_des, np.zeros(system.nu)))
+    dq_dv = A[2 * m :, m : 2 * m]
+    dxO_dv = A[:m, m : 2 * m]  # J_Or^-1
+    K = dq_dv @ np.linalg.inv(dxO_dv)
+    T = np.zeros((system.nx, 2 * m))
+    T[:m, :m] = np.eye(m)
+    T[m : 2 * m, m:] = np.eye(m)
+    T[2 * m :, :m] = K
+    return T
+
+
+def riccati_terminal_weight(
+    system: System, x_des: np.ndarray, u_des: np.ndarray, Q: np.ndarray, R: np.ndarray, h: float
+) -> np.ndarray:
+    """P from the discrete algebraic Riccati equation at the goal (Theorem 1's terminal cost).
+
+    The redundant state x = [x_O, v_O, q] is not stabilisable as it stands (its
+    grasp-inconsistent directions are uncontrollable), so the Riccati equation is
+    solved in the minimal coordinates z = (x_O, v_O): the exact zero-order-hold
+    discretisation of the linearisation at (x_des, u_des), with stage cost
+    h (z^T T^T Q T z + u^T R u), the same as the OCP's. Returns P = L^T P_z L,
+    where L picks z out of the error e, so that V(e) = e^T P e is the LQR
+    cost-to-go of the OCP's own cost near the goal.
+    """
+    m = system.m
+    jac = ca.Function("AB", [system.x_sym, system.u_sym],
+                      [ca.jacobian(system.f_expr, system.x_sym), ca.jacobian(system.f_expr, system.u_sym)])
+    A, B = (np.array(v) for v in jac(x_des, u_des))
+    T = minimal_coordinates(system, x_des)
+    Az, Bz = (A @ T)[: 2 * m], B[: 2 * m]
+    nz, nu = Az.shape[0], Bz.shape[1]
+    big = np.zeros((nz + nu, nz + nu))
+    big[:nz, :nz], big[:nz, nz:] = Az, Bz
+    E = scipy.linalg.expm(big * h)
+    Ad, Bd = E[:nz, :nz], E[:nz, nz:]
+    Pz = scipy.linalg.solve_discrete_are(Ad, Bd, h * T.T @ Q @ T, h * R)
+    L = np.zeros((2 * m, system.nx))
+    L[:, : 2 * m] = np.eye(2 * m)
+    return L.T @ Pz @ L
+
+
+@dataclass
+class OcpLayout:
+    """Where each stage's variables sit in w."""
+
+    nx: int
+    nu: int
+    N: int
+
+    def x_index(self, k: int) -> slice:
+        """Slice of x_k in w."""
+        start = k * (self.nx + self.nu)
+        return slice(start, start + self.nx)
+
+    def u_index(self, k: int) -> slice:
+        """Slice of u_k in w."""
+        start = k * (self.nx + self.nu) + self.nx
+        return slice(start, start + self.nu)
+
+    @property
+    def nw(self) -> int:
+        """Number of decision variables."""
+        return self.N * (self.nx + self.nu) + self.nx
+
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(X (N+1, nx), U (N, nu)) from w."""
+        w = np.ravel(w)
+        X = np.stack([w[self.x_index(k)] for k in range(self.N + 1)])
+        U = np.stack([w[self.u_index(k)] for k in range(self.N)])
+        return X, U
+
+    def pack(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """w from (X, U)."""
+        w = np.zeros(self.nw)
+        for k in range(self.N + 1):
+            w[self.x_index(k)] = X[k]
+        for k in range(self.N):
+            w[self.u_index(k)] = U[k]
+        return w
+
+
+class OptimalControlProblem:
+    """The NLP of one NMPC step, built once: ``min_w J(w; p)  s.t.  lbg <= g(w; p) <= ubg``.
+
+    Parameters ``p = [x(t_i), x_des, u_ref]``. Attributes: ``nlp`` (dict for
+    ``nlpsol``), ``lbw, ubw, lbg, ubg``, ``layout``, ``F`` (the RK4 step),
+    ``equality`` (per constraint), ``P``, ``u_ref``, ``x_des``.
+    """
+
+    def __init__(self, scenario: Scenario, system: System | None = None) -> None:
+        self.scenario = scenario
+        self.system = system = system or scenario.system
+        ctrl = scenario.controller
+        self.h, self.N = ctrl.h, ctrl.intervals
+        nx, nu, N = system.nx, system.nu, self.N
+        self.layout = OcpLayout(nx, nu, N)
+        self.x_des = scenario.x_des()
+        self.u_hold = system.holding_wrench(self.x_des)
+        w = ctrl.weights
+        self.u_ref = self.u_hold if w.input_cost == "offset" else np.zeros(nu)
+        self.Q, self.R = _diag(w.Q, nx), _diag(w.R, nu)
+        if w.P == "riccati":
+            self.P = riccati_terminal_weight(system, self.x_des, self.u_hold, self.Q, self.R, self.h)
+        elif w.P == "Q":
+            self.P = self.Q.copy()
+        else:
+            self.P = _diag(w.P, nx)
+        self.F = rk4_step(system.f, self.h, ctrl.rk_substeps)
+        self.state_set: ConstraintSet = state_constraints(scenario, system)
+        u_lo, u_hi, self.torque_set = input_constraints(scenario, system)
+
+        W = ca.SX.sym("w", self.layout.nw)
+        p = ca.SX.sym("p", 2 * nx + nu)
+        x0, xd, ur = p[:nx], p[nx : 2 * nx], p[2 * nx :]
+        Xs = [W[self.layout.x_index(k)] for k in range(N + 1)]
+        Us = [W[self.layout.u_index(k)] for k in range(N)]
+        Qd, Rd, Pd = ca.DM(self.Q), ca.DM(self.R), ca.DM(self.P)
+        J = 0
+        g, lbg, ubg, eq = [Xs[0] - x0], [np.zeros(nx)], [np.zeros(nx)], [True] * nx
+        ns = len(self.state_set.lower)
+        gamma = ctrl.collision_decay
+        barrier = np.array([k in COLLISION_KINDS for k in self.state_set.kinds], float)
+        for k in range(N):
+            e, du = Xs[k] - xd, Us[k] - ur
+            J += self.h * (e.T @ Qd @ e + du.T @ Rd @ du)
+            if self.torque_set is not None:
+                g.append(self.torque_set.function(Xs[k], Us[k]))
+                lbg.append(self.torque_set.lower)
+                ubg.append(self.torque_set.upper)
+                eq += [False] * len(self.torque_set.lower)
+            g.append(Xs[k + 1] - self.F(Xs[k], Us[k]))
+            lbg.append(np.zeros(nx))
+            ubg.append(np.zeros(nx))
+            eq += [True] * nx
+            g_next = self.state_set.function(Xs[k + 1])
+            if gamma is not None:  # discrete-time barrier: h(x_{k+1}) >= (1 - gamma) h(x_k)
+                g_next = g_next - (1 - gamma) * ca.DM(barrier) * self.state_set.function(Xs[k])
+            g.append(g_next)
+            lbg.append(self.state_set.lower)
+            ubg.append(self.state_set.upper)
+            eq += [False] * ns
+        eN = Xs[N] - xd
+        J += eN.T @ Pd @ eN
+        if w.terminal_alpha is not None:
+            g.append(eN.T @ Pd @ eN)
+            lbg.append([-np.inf])
+            ubg.append([w.terminal_alpha])
+            eq.append(False)
+        self.nlp = {"x": W, "p": p, "f": J, "g": ca.vertcat(*g)}
+        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        self.equality = eq
+        lbw, ubw = np.full(self.layout.nw, -np.inf), np.full(self.layout.nw, np.inf)
+        for k in range(N):
+            lbw[self.layout.u_index(k)], ubw[self.layout.u_index(k)] = u_lo, u_hi
+        self.lbw, self.ubw = lbw, ubw
+        self.objective = ca.Function("J", [W, p], [J])
+
+    def parameters(self, x0: np.ndarray) -> np.ndarray:
+        """p for a measured state."""
+        return np.concatenate([x0, self.x_des, self.u_ref])
+
+    def initial_guess(self, x0: np.ndarray) -> np.ndarray:
+        """A cold start: hold the measured state with the holding wrench."""
+        X = np.tile(x0, (self.N + 1, 1))
+        U = np.tile(np.clip(self.u_hold, self.lbw[self.layout.u_index(0)], self.ubw[self.layout.u_index(0)]),
+                    (self.N, 1))
+        return self.layout.pack(X, U)
+
+    def shifted_guess(self, w: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        """Warm start: the previous plan shifted by one interval, the last input repeated."""
+        X, U = self.layout.unpack(w)
+        U = np.vstack([U[1:], U[-1:]])
+        X = np.vstack([X[1:], np.array(self.F(X[-1], U[-1])).T])
+        X[0] = x0
+        return self.layout.pack(X, U)

@@ -1,0 +1,87 @@
+"""The result file: one ``result.npz`` per run, complete and auditable, loadable with NumPy alone.
+
+Arrays (K recorded points, S samples, N agents, B collision bodies, Z obstacles):
+``t`` (K), ``x`` (K, nx), ``object_pose`` (K, 6), ``object_velocity`` (K, 6), ``q`` (K, n),
+``ee_pose`` (K, N, 6), ``t_sample`` (S), ``u`` (S, nu), ``solve_time`` (S),
+``solver_status`` (S), ``fallback`` (S), ``iterations`` (S), ``body_center`` (K, B, 3),
+``body_shape`` (K, B, 3, 3), ``obstacle_center`` (Z, 3), ``obstacle_shape`` (Z, 3, 3), and
+``meta``, a JSON string (scenario, solver, version, layout, wall time, completeness).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ARRAYS = (
+    "t", "x", "object_pose", "object_velocity", "q", "ee_pose", "t_sample", "u", "solve_time",
+    "solver_status", "fallback", "iterations", "body_center", "body_shape", "obstacle_center",
+    "obstacle_shape",
+)
+
+
+@dataclass
+class Result:
+    """A closed-loop run. ``meta['complete']`` is False for an interrupted or failed run."""
+
+    arrays: dict[str, np.ndarray]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        arrays = self.__dict__.get("arrays", {})
+        if name in arrays:
+            return arrays[name]
+        raise AttributeError(name)
+
+    @property
+    def complete(self) -> bool:
+        """Whether the run reached its final time."""
+        return bool(self.meta.get("complete", False))
+
+    def save(self, path: str | Path) -> Path:
+        """Write atomically (a crash mid-write never leaves a broken file)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+        os.close(fd)
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, meta=np.array(json.dumps(self.meta, default=_jsonable)), **self.arrays)
+        os.replace(tmp, path)
+        return path
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return value.item()
+    return str(value)
+
+
+def load_result(path: str | Path) -> Result:
+    """Load a result file (or the ``result.npz`` inside a run folder) and check its layout."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "result.npz"
+    if not path.exists():
+        raise FileNotFoundError(f"no result at {path}: give a run folder or its result.npz")
+    with np.load(path, allow_pickle=False) as data:
+        missing = [k for k in (*ARRAYS, "meta") if k not in data]
+        if missing:
+            raise ValueError(f"{path} is not a coopmpc result: missing {missing}")
+        arrays = {k: data[k] for k in ARRAYS}
+        meta = json.loads(str(data["meta"]))
+    K, S = len(arrays["t"]), len(arrays["t_sample"])
+    for k in ("x", "object_pose", "object_velocity", "q", "ee_pose", "body_center", "body_shape"):
+        if len(arrays[k]) != K:
+            raise ValueError(f"{path}: {k} has {len(arrays[k])} rows, t has {K}")
+    for k in ("u", "solve_time", "solver_status", "fallback", "iterations"):
+        if len(arrays[k]) != S:
+            raise ValueError(f"{path}: {k} has {len(arrays[k])} rows, t_sample has {S}")
+    return Result(arrays, meta)
