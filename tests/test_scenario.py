@@ -252,12 +252,6 @@ def test_bad_input_is_rejected_naming_the_field(data, mutate, expected):
         assert part in message, f"{part!r} not in the rejection message:\n{message}"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG (constraints.state_constraint_report / scenario.check_physics): a start exactly on a "
-    "joint bound is accepted; the paper's bounds are strict (eps < a_11 < pi/2 - eps) and "
-    "check_physics says it rejects states 'at a singularity or bound'",
-)
 def test_start_at_a_joint_bound_is_rejected(data):
     a1 = data["agents"][0]["q0"][2]
     data["agents"][0]["bounds"]["q_lower"][2] = a1  # the start (and the goal) sit exactly on the bound

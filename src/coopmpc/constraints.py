@@ -56,6 +56,16 @@ class ConstraintSet:
     names: list[str]
     kinds: list[str]
 
+    def tightened(self, backoff: float) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds moved inwards by ``backoff`` times max(|bound|, 1): a margin for the
+        mismatch between the prediction and the plant and for the motion between the
+        points where the OCP checks them."""
+        lo, hi = self.lower.copy(), self.upper.copy()
+        fin_lo, fin_hi = np.isfinite(lo), np.isfinite(hi)
+        lo[fin_lo] += backoff * np.maximum(np.abs(lo[fin_lo]), 1)
+        hi[fin_hi] -= backoff * np.maximum(np.abs(hi[fin_hi]), 1)
+        return lo, hi
+
     def violations(self, g: np.ndarray, tol: float = 0.0) -> list[tuple[str, float, float, float]]:
         """(name, value, lower, upper) of every entry outside its bounds by more than tol."""
         g = np.ravel(g)
@@ -159,11 +169,21 @@ def input_constraints(scenario: Scenario, system: System) -> tuple[np.ndarray, n
 
 
 def state_constraint_report(scenario: Scenario, x: np.ndarray) -> list[str]:
-    """Messages for every state constraint that x violates (used to validate scenarios)."""
+    """Messages for every state constraint that x violates (used to validate scenarios).
+
+    Joint bounds are strict, as the paper's (eps < a < pi/2 - eps): a state on one is rejected.
+    """
     cs = state_constraints(scenario, scenario.system)
     g = np.array(cs.function(x)).ravel()
-    return [
+    messages = [
         f"{name} = {value:.6g} is outside [{lo:.6g}, {hi:.6g}]"
         + (" (a body starts inside an obstacle or another body)" if "clearance" in name else "")
         for name, value, lo, hi in cs.violations(g)
     ]
+    kinds = np.array(cs.kinds)
+    on_bound = (kinds == "joint") & ((g == cs.lower) | (g == cs.upper))
+    messages += [
+        f"{cs.names[k]} = {g[k]:.6g} is on its bound [{cs.lower[k]:.6g}, {cs.upper[k]:.6g}]; joint bounds are strict"
+        for k in np.nonzero(on_bound)[0]
+    ]
+    return messages

@@ -38,18 +38,26 @@ from coopmpc.system import System
 
 
 def rk4_step(f: ca.Function, h: float, substeps: int) -> ca.Function:
-    """F(x, u): the state after h under constant u, by ``substeps`` RK4 steps."""
+    """F(x, u) -> (x_next, x_sub): the state after h under constant u by ``substeps`` RK4 steps.
+
+    ``x_sub`` (nx x substeps-1) holds the states at the interior substep ends, where
+    the OCP checks the path constraints between the shooting nodes as well.
+    """
     x = ca.SX.sym("x", f.size1_in(0))
     u = ca.SX.sym("u", f.size1_in(1))
     dt = h / substeps
     xk = x
-    for _ in range(substeps):
+    interior = []
+    for j in range(substeps):
         k1 = f(xk, u)
         k2 = f(xk + dt / 2 * k1, u)
         k3 = f(xk + dt / 2 * k2, u)
         k4 = f(xk + dt * k3, u)
         xk = xk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return ca.Function("F", [x, u], [xk], ["x", "u"], ["x_next"])
+        if j < substeps - 1:
+            interior.append(xk)
+    x_sub = ca.horzcat(*interior) if interior else ca.SX.zeros(x.shape[0], 0)
+    return ca.Function("F", [x, u], [xk, x_sub], ["x", "u"], ["x_next", "x_sub"])
 
 
 def _diag(value: float | list[float], size: int) -> np.ndarray:
@@ -186,6 +194,10 @@ class OptimalControlProblem:
         ns = len(self.state_set.lower)
         gamma = ctrl.collision_decay
         barrier = np.array([k in COLLISION_KINDS for k in self.state_set.kinds], float)
+        s_lo, s_hi = self.state_set.tightened(ctrl.backoff)
+        node_lo = s_lo.copy()
+        if gamma is not None:  # (h_{k+1} - lo) >= (1 - gamma) (h_k - lo) on the barrier rows
+            node_lo[barrier > 0] = gamma * s_lo[barrier > 0]
         for k in range(N):
             e, du = Xs[k] - xd, Us[k] - ur
             J += self.h * (e.T @ Qd @ e + du.T @ Rd @ du)
@@ -194,16 +206,22 @@ class OptimalControlProblem:
                 lbg.append(self.torque_set.lower)
                 ubg.append(self.torque_set.upper)
                 eq += [False] * len(self.torque_set.lower)
-            g.append(Xs[k + 1] - self.F(Xs[k], Us[k]))
+            x_next, x_sub = self.F(Xs[k], Us[k])
+            g.append(Xs[k + 1] - x_next)
             lbg.append(np.zeros(nx))
             ubg.append(np.zeros(nx))
             eq += [True] * nx
+            for j in range(ctrl.rk_substeps - 1):  # between the nodes, from the prediction
+                g.append(self.state_set.function(x_sub[:, j]))
+                lbg.append(s_lo)
+                ubg.append(s_hi)
+                eq += [False] * ns
             g_next = self.state_set.function(Xs[k + 1])
             if gamma is not None:  # discrete-time barrier: h(x_{k+1}) >= (1 - gamma) h(x_k)
                 g_next = g_next - (1 - gamma) * ca.DM(barrier) * self.state_set.function(Xs[k])
             g.append(g_next)
-            lbg.append(self.state_set.lower)
-            ubg.append(self.state_set.upper)
+            lbg.append(node_lo)
+            ubg.append(s_hi)
             eq += [False] * ns
         eN = Xs[N] - xd
         J += eN.T @ Pd @ eN
@@ -236,6 +254,6 @@ class OptimalControlProblem:
         """Warm start: the previous plan shifted by one interval, the last input repeated."""
         X, U = self.layout.unpack(w)
         U = np.vstack([U[1:], U[-1:]])
-        X = np.vstack([X[1:], np.array(self.F(X[-1], U[-1])).T])
+        X = np.vstack([X[1:], np.array(self.F(X[-1], U[-1])[0]).T])
         X[0] = x0
         return self.layout.pack(X, U)

@@ -220,6 +220,9 @@ class ControllerSpec(Strict):
     solver: str = "ipopt"
     solver_options: dict[str, Any] = {}
     time_limit: float | None = Field(None, gt=0, description="wall-time limit per solve [s]")
+    backoff: float = Field(
+        0.0, ge=0, lt=0.5, description="the OCP tightens every state bound by backoff * max(|bound|, 1)"
+    )
     collision_decay: float | None = Field(
         None, gt=0, le=1, description="gamma of the barrier h(x_{k+1}) >= (1 - gamma) h(x_k); null: h >= 0"
     )

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import casadi as ca
 import numpy as np
 from scipy.integrate import solve_ivp
 
@@ -80,11 +79,11 @@ class _Recorder:
         K = len(X)
         m, n_b = sys_.m, sys_.n_bodies
         x_O, v_O, q = X[:, :m], X[:, m : 2 * m], X[:, 2 * m :]
-        if K:
-            ee = np.array(sys_.ee_pose.map(K)(q.T)).T.reshape(K, sys_.n_agents, 6)
+        if K:  # mapped outputs are concatenated horizontally, one block per point
+            ee = np.array(sys_.ee_pose.map(K)(q.T)).reshape(sys_.n_agents, K, 6).transpose(1, 0, 2)
             centers, shapes, _ = sys_.bodies.map(K)(X.T)
-            centers = np.array(centers).reshape(n_b, 3, K, order="F").transpose(2, 0, 1)
-            shapes = np.array(shapes).reshape(n_b, 3, 3, K, order="F").transpose(3, 0, 1, 2)
+            centers = np.array(centers).reshape(n_b, K, 3).transpose(1, 0, 2)
+            shapes = np.array(shapes).reshape(n_b, 3, K, 3).transpose(2, 0, 1, 3)
         else:
             ee, centers, shapes = np.zeros((0, sys_.n_agents, 6)), np.zeros((0, n_b, 3)), np.zeros((0, n_b, 3, 3))
         obs = self.scenario.obstacles

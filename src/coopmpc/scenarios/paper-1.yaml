@@ -78,4 +78,5 @@ controller:
   rk_substeps: 2
   input_set: box
   collision_decay: 0.1
+  backoff: 0.02
   weights: {Q: 10, R: 2, P: riccati, input_cost: offset}

@@ -77,4 +77,5 @@ controller:
   rk_substeps: 2
   input_set: box
   collision_decay: 0.1
+  backoff: 0.02
   weights: {Q: 0.5, R: 0.5, P: riccati, input_cost: offset}

@@ -22,6 +22,7 @@ DEFAULTS: dict[str, Any] = {
     # operations per stage); L-BFGS converges to the same tolerance several times faster.
     "ipopt.hessian_approximation": "limited-memory",
     "ipopt.warm_start_init_point": "yes",
+    "ipopt.bound_relax_factor": 0.0,  # the input bounds hold exactly, not to 1e-8
     "ipopt.warm_start_bound_push": 1e-8,
     "ipopt.warm_start_mult_bound_push": 1e-8,
 }

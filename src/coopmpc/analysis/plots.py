@@ -1,0 +1,193 @@
+"""Plots of a result as PNG files: the figures of the paper's simulation section and more.
+
+- ``object_errors.png``: x_O - x_O,des (paper's Fig. "errors of the object");
+- ``object_velocities.png``: v_O (Fig. "velocities of the object");
+- ``<agent>_errors.png``: each vehicle's and arm's joint errors q_i - q_i,des;
+- ``<agent>_inputs.png``: each agent's inputs u_i with their bounds;
+- ``clearance.png``: exact clearance of every constrained pair, with the zero line;
+- ``paths_top.png``: a top-down view of the paths, obstacles and bodies.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Ellipse  # noqa: E402
+
+from coopmpc.analysis.metrics import clearances, scenario_of  # noqa: E402
+from coopmpc.result import Result  # noqa: E402
+from coopmpc.scenario import Scenario  # noqa: E402
+
+UNITS = {"x": "m", "y": "m", "z": "m", "phi": "rad", "theta": "rad", "psi": "rad",
+         "vx": "m/s", "vy": "m/s", "vz": "m/s", "wx": "rad/s", "wy": "rad/s", "wz": "rad/s"}
+
+
+def _coordinate_unit(name: str) -> str:
+    coord = name.split(".")[-1]
+    if coord in UNITS:
+        return UNITS[coord]
+    return "m" if coord.startswith("base_") and coord[5:] in ("x", "y", "z") else "rad"
+
+
+def _time_series(ax, t, Y, names, ylabel, title):
+    for k, name in enumerate(names):
+        ax.plot(t, Y[:, k], label=name)
+    ax.axhline(0.0, color="0.6", lw=0.8)
+    ax.set_xlabel("time t [s]")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8, ncol=2)
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _wrap(err: np.ndarray, angular: list[bool]) -> np.ndarray:
+    err = err.copy()
+    for k, ang in enumerate(angular):
+        if ang:
+            err[:, k] = (err[:, k] + np.pi) % (2 * np.pi) - np.pi
+    return err
+
+
+def _ellipse_xy(center: np.ndarray, shape: np.ndarray, **kw) -> Ellipse:
+    """The top-down shadow of an ellipsoid: its projection onto the x-y plane."""
+    Q = np.linalg.inv(shape)[:2, :2]  # projection of E(c, Q) is E(c_xy, Q_xy)
+    w, V = np.linalg.eigh(Q)
+    angle = np.degrees(np.arctan2(V[1, 1], V[0, 1]))
+    return Ellipse(center[:2], 2 * np.sqrt(w[1]), 2 * np.sqrt(w[0]), angle=angle, **kw)
+
+
+def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None = None) -> list[Path]:
+    """Write every plot of a result into out_dir; returns the paths."""
+    scenario = scenario or scenario_of(result)
+    system = scenario.system
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t, X = result.t, result.x
+    m = system.m
+    names = system.state_names
+    x_des = np.asarray(result.meta["x_des"])
+    rot = [c in ("phi", "theta", "psi") for c in system.task]
+    paths = []
+    title_run = f"{scenario.name}" + ("" if result.complete else " (INCOMPLETE run)")
+
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    err = _wrap(X[:, :m] - x_des[:m], rot)
+    pos = [k for k, r in enumerate(rot) if not r]
+    ang = [k for k, r in enumerate(rot) if r]
+    _time_series(axes[0], t, err[:, pos], [f"{system.task[k]} error" for k in pos], "position error [m]",
+                 f"{title_run}: object pose error x_O - x_O,des")
+    if ang:
+        _time_series(axes[1], t, err[:, ang], [f"{system.task[k]} error" for k in ang], "angle error [rad]", "")
+    else:
+        axes[1].set_visible(False)
+    paths.append(_save(fig, out / "object_errors.png"))
+
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    vn = names[m : 2 * m]
+    _time_series(axes[0], t, X[:, m : 2 * m][:, pos], [vn[k].split(".")[-1] for k in pos], "velocity [m/s]",
+                 f"{title_run}: object velocity v_O")
+    if ang:
+        _time_series(axes[1], t, X[:, m : 2 * m][:, ang], [vn[k].split(".")[-1] for k in ang],
+                     "angular velocity [rad/s]", "")
+    else:
+        axes[1].set_visible(False)
+    paths.append(_save(fig, out / "object_velocities.png"))
+
+    u_names = system.input_names
+    ts = result.t_sample
+    for i, agent in enumerate(system.agents):
+        sl = system.q_slices[i]
+        qn = [n.split(".")[-1] for n in names[2 * m :][sl]]
+        e = X[:, 2 * m :][:, sl] - x_des[2 * m :][sl]
+        base = [k for k, n in enumerate(qn) if n.startswith("base_")]
+        arm = [k for k, n in enumerate(qn) if not n.startswith("base_")]
+        fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+        _time_series(axes[0], t, e[:, base], [f"{qn[k]} error" for k in base],
+                     "vehicle error [m or rad]", f"{title_run}: {agent.name} vehicle errors q - q_des")
+        _time_series(axes[1], t, e[:, arm], [f"{qn[k]} error" for k in arm], "arm joint error [rad]",
+                     f"{agent.name} arm errors")
+        paths.append(_save(fig, out / f"{agent.name}_errors.png"))
+
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        cols = slice(i * m, (i + 1) * m)
+        u_max = np.asarray(scenario.agents[i].bounds.u_max)
+        for k, name in enumerate(u_names[cols]):
+            if len(ts):
+                ax.step(np.append(ts, ts[-1] + scenario.controller.h), np.append(result.u[:, cols][:, k],
+                        result.u[-1, cols][k]), where="post", label=name.split(".")[-1])
+        for b in np.unique(u_max):
+            ax.axhline(b, color="r", ls="--", lw=1)
+            ax.axhline(-b, color="r", ls="--", lw=1)
+        ax.plot([], [], "r--", lw=1, label="bound")
+        ax.set_xlabel("time t [s]")
+        ax.set_ylabel("force [N] / moment [N m]")
+        ax.set_title(f"{title_run}: {agent.name} inputs u (end-effector wrench)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8, ncol=3)
+        paths.append(_save(fig, out / f"{agent.name}_inputs.png"))
+
+    clear = clearances(result, scenario)
+    if clear:
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        for name, d in clear.items():
+            ax.plot(t, d, label=name)
+        ax.axhline(0.0, color="r", lw=1, label="contact")
+        ax.set_xlabel("time t [s]")
+        ax.set_ylabel("clearance [m]")
+        ax.set_title(f"{title_run}: exact clearance between bounding ellipsoids")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+        paths.append(_save(fig, out / "clearance.png"))
+
+    paths.append(plot_paths(result, out / "paths_top.png", scenario))
+    return paths
+
+
+def plot_paths(result: Result, path: str | Path, scenario: Scenario, snapshots: int = 6) -> Path:
+    """Top-down view: object and base paths, obstacles, bodies at a few instants."""
+    system = scenario.system
+    fig, ax = plt.subplots(figsize=(7.5, 7.5))
+    for z, obs in enumerate(scenario.obstacles):
+        ax.add_patch(_ellipse_xy(result.obstacle_center[z], result.obstacle_shape[z], color="0.3", alpha=0.5,
+                                 label="obstacle" if z == 0 else None))
+    K = len(result.t)
+    idx = np.unique(np.linspace(0, K - 1, snapshots).astype(int)) if K else []
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for k in idx:
+        for b in range(system.n_bodies):
+            is_obj = b == system.n_agents
+            ax.add_patch(_ellipse_xy(result.body_center[k, b], result.body_shape[k, b], fill=False,
+                                     ec="k" if is_obj else colors[b % len(colors)], lw=0.8, alpha=0.6,
+                                     ls="-" if is_obj else "--"))
+        ax.annotate(f"{result.t[k]:.0f} s", result.object_pose[k, :2], fontsize=7, xytext=(4, 4),
+                    textcoords="offset points")
+    ax.plot(result.object_pose[:, 0], result.object_pose[:, 1], "k-", lw=2, label="object")
+    for i, agent in enumerate(system.agents):
+        names = agent.chain.joint_names
+        q = result.q[:, system.q_slices[i]]
+        if "base_x" in names and "base_y" in names:
+            ax.plot(q[:, names.index("base_x")], q[:, names.index("base_y")], color=colors[i % len(colors)],
+                    label=f"{agent.name} base (bodies dashed)")
+    goal = scenario.object_pose_des
+    ax.plot(goal[0], goal[1], "g*", ms=14, label="goal")
+    ax.plot(result.object_pose[0, 0], result.object_pose[0, 1], "ko", label="start")
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"{scenario.name}: top-down view (bodies at {len(idx)} instants)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, Path(path))

@@ -1,0 +1,127 @@
+"""The ``coopmpc`` command: run, list, plot and check scenarios.
+
+Exit codes: 0 success; 1 the run finished but a constraint was violated, a
+fallback happened, or it did not converge (or it was incomplete); 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from coopmpc import __version__
+
+
+def _progress_printer(stream=sys.stderr):
+    start = time.perf_counter()
+    is_tty = stream.isatty()
+
+    def show(p) -> None:
+        width = 30
+        done = int(width * p.step / p.steps)
+        bar = "#" * done + "-" * (width - done)
+        line = (f"[{bar}] step {p.step}/{p.steps}  t = {p.t:6.1f} s  solve {1e3 * p.info.solve_time:6.1f} ms"
+                f"  |e_pose| = {p.error_norm:7.4f}  wall {time.perf_counter() - start:6.1f} s"
+                + ("  FALLBACK" if p.info.fallback else ""))
+        if is_tty:
+            stream.write("\r" + line)
+            if p.step == p.steps:
+                stream.write("\n")
+        elif p.step % max(1, p.steps // 20) == 0 or p.step == p.steps or p.info.fallback:
+            stream.write(line + "\n")
+        stream.flush()
+
+    return show
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from coopmpc.analysis.metrics import compute_metrics, format_metrics
+    from coopmpc.analysis.plots import plot_result
+    from coopmpc.scenario import load_scenario
+    from coopmpc.simulate import simulate
+
+    scenario = load_scenario(args.scenario)
+    out = Path(args.out or Path("runs") / scenario.name)
+    print(f"coopmpc {__version__}: running {scenario.name} with {args.solver or scenario.controller.solver}"
+          f" for {args.duration or scenario.controller.duration} s; results in {out}/", file=sys.stderr)
+    result = simulate(scenario, solver=args.solver, duration=args.duration, out_dir=out,
+                      progress=None if args.quiet else _progress_printer())
+    metrics = compute_metrics(result, scenario)
+    (out / "metrics.json").write_text(json.dumps(metrics.as_dict(), indent=2))
+    if not args.no_plots:
+        plot_result(result, out, scenario)
+    print(format_metrics(metrics))
+    print(f"result: {out / 'result.npz'}" + ("" if args.no_plots else f"; plots: {out}/*.png"))
+    return 0 if metrics.ok else 1
+
+
+def _cmd_list(args: argparse.Namespace) -> int:
+    from coopmpc.scenario import builtin_scenarios, load_scenario
+
+    for name in builtin_scenarios():
+        sc = load_scenario(name)
+        print(f"{name:<22} {' '.join(sc.description.split())}")
+    return 0
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from coopmpc.analysis.plots import plot_result
+    from coopmpc.result import load_result
+
+    result = load_result(args.dir)
+    out = Path(args.out or (args.dir if Path(args.dir).is_dir() else Path(args.dir).parent))
+    for p in plot_result(result, out):
+        print(p)
+    return 0
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from coopmpc.scenario import load_scenario
+
+    sc = load_scenario(args.file)
+    s = sc.system
+    print(f"{args.file}: valid scenario '{sc.name}': {s.n_agents} agents, {len(sc.obstacles)} obstacles, "
+          f"state {s.nx}, input {s.nu}, horizon {sc.controller.intervals} x {sc.controller.h} s")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``coopmpc`` command."""
+    parser = argparse.ArgumentParser(prog="coopmpc", description="NMPC for cooperative manipulation.")
+    parser.add_argument("--version", action="version", version=f"coopmpc {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("run", help="run a scenario's closed loop")
+    p.add_argument("scenario", help="built-in scenario name (see 'coopmpc list') or a YAML file")
+    p.add_argument("--out", help="output folder (default runs/<scenario name>)")
+    p.add_argument("--solver", help="solver back-end (default: the scenario's)")
+    p.add_argument("--duration", type=float, help="simulated time [s] (default: the scenario's)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_run)
+    p = sub.add_parser("list", help="list the built-in scenarios")
+    p.set_defaults(func=_cmd_list)
+    p = sub.add_parser("plot", help="plot a result (run folder or result.npz)")
+    p.add_argument("dir")
+    p.add_argument("--out", help="folder for the PNG files (default: next to the result)")
+    p.set_defaults(func=_cmd_plot)
+    p = sub.add_parser("check", help="validate a scenario file")
+    p.add_argument("file")
+    p.set_defaults(func=_cmd_check)
+    args = parser.parse_args(argv)
+    from coopmpc.scenario import ScenarioError
+
+    try:
+        return args.func(args)
+    except ScenarioError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

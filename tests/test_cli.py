@@ -1,0 +1,39 @@
+"""The coopmpc command."""
+
+from __future__ import annotations
+
+import yaml
+
+from coopmpc.cli import main
+from coopmpc.result import load_result
+from coopmpc.scenario import builtin_scenarios
+
+
+def test_list_names_every_builtin(capsys):
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert all(name in out for name in builtin_scenarios())
+
+
+def test_check_accepts_a_builtin_and_rejects_a_bad_file(tmp_path, capsys):
+    assert main(["check", "paper-2"]) == 0
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"name": "x"}))
+    assert main(["check", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "agents" in err and "Field required" in err
+
+
+def test_run_writes_result_metrics_and_plots_and_fails_when_not_converged(tmp_path, capsys):
+    code = main(["run", "paper-1", "--duration", "0.2", "--out", str(tmp_path), "--quiet"])
+    assert code == 1  # 0.2 s does not reach the goal
+    out = capsys.readouterr().out
+    assert "converged (1 cm, 0.01 rad)" in out and "NOT OK" in out
+    assert load_result(tmp_path).complete
+    assert (tmp_path / "metrics.json").exists() and (tmp_path / "paths_top.png").exists()
+
+
+def test_plot_command(tmp_path, capsys):
+    main(["run", "paper-1", "--duration", "0.1", "--out", str(tmp_path), "--quiet", "--no-plots"])
+    assert main(["plot", str(tmp_path)]) == 0
+    assert (tmp_path / "object_errors.png").exists()

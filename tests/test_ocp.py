@@ -1,0 +1,142 @@
+"""The optimal control problem: integrator order, Riccati terminal weight, solution properties."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.linalg
+
+from coopmpc.constraints import COLLISION_KINDS
+from coopmpc.ocp import OptimalControlProblem, minimal_coordinates, rk4_step
+from coopmpc.scenario import load_scenario
+from coopmpc.simulate import Plant
+from coopmpc.solvers import make_backend
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario("paper-1")
+
+
+@pytest.fixture(scope="module")
+def ocp(scenario):
+    return OptimalControlProblem(scenario)
+
+
+@pytest.fixture(scope="module")
+def backend(ocp):
+    return make_backend("ipopt", ocp)
+
+
+def moving_state(scenario):
+    x = scenario.x0().copy()
+    x[4:8] = [0.4, 0.3, 0.05, 0.1]
+    return x
+
+
+def test_rk4_is_fourth_order_against_the_plant(scenario):
+    """Halving the substep divides the one-interval error by about 2^4."""
+    system = scenario.system
+    x = moving_state(scenario)
+    u = system.holding_wrench(x) + np.array([3, 2, 1, 0.3, 3, 2, -1, 0.2])
+    _, xs = Plant(system, rtol=1e-12, atol=1e-12).step(x, u, 0.0, 0.1)
+    errors = [np.abs(np.array(rk4_step(system.f, 0.1, n)(x, u)[0]).ravel() - xs[-1]).max() for n in (2, 4, 8)]
+    assert errors[0] / errors[1] > 10 and errors[1] / errors[2] > 10, errors
+
+
+def test_interior_substep_states_lie_on_the_trajectory(scenario):
+    system = scenario.system
+    x = moving_state(scenario)
+    u = system.holding_wrench(x)
+    F = rk4_step(system.f, 0.1, 4)
+    x_next, x_sub = (np.array(v) for v in F(x, u))
+    first = np.array(rk4_step(system.f, 0.025, 1)(x, u)[0]).ravel()
+    assert x_sub.shape == (system.nx, 3)
+    np.testing.assert_allclose(x_sub[:, 0], first, atol=1e-12)
+
+
+def test_minimal_coordinates_are_tangent_to_the_grasp_constraint(scenario):
+    system = scenario.system
+    x_des = scenario.x_des()
+    T = minimal_coordinates(system, x_des)
+    R = ca.Function("dr", [system.x_sym], [ca.jacobian(system.grasp_residual(system.x_sym), system.x_sym)])
+    np.testing.assert_allclose(np.array(R(x_des)) @ T, 0, atol=1e-9)
+
+
+def test_riccati_weight_solves_the_riccati_equation_and_stabilises(scenario, ocp):
+    """P_z solves the DARE of the minimal linearisation; the LQR closed loop is stable."""
+    system = scenario.system
+    m, h = system.m, ocp.h
+    P = ocp.P
+    np.testing.assert_allclose(P, P.T, atol=1e-9)
+    assert np.linalg.eigvalsh(P)[0] > -1e-9
+    Pz = P[: 2 * m, : 2 * m]
+    assert np.linalg.eigvalsh(Pz)[0] > 0
+    jac = ca.Function("AB", [system.x_sym, system.u_sym],
+                      [ca.jacobian(system.f_expr, system.x_sym), ca.jacobian(system.f_expr, system.u_sym)])
+    A, B = (np.array(v) for v in jac(ocp.x_des, ocp.u_hold))
+    T = minimal_coordinates(system, ocp.x_des)
+    Az, Bz = (A @ T)[: 2 * m], B[: 2 * m]
+    n = 2 * m
+    big = np.zeros((n + system.nu, n + system.nu))
+    big[:n, :n], big[:n, n:] = Az, Bz
+    E = scipy.linalg.expm(big * h)
+    Ad, Bd = E[:n, :n], E[:n, n:]
+    Qz, R = h * T.T @ ocp.Q @ T, h * ocp.R
+    K = np.linalg.solve(R + Bd.T @ Pz @ Bd, Bd.T @ Pz @ Ad)
+    residual = Ad.T @ Pz @ Ad - Pz - Ad.T @ Pz @ Bd @ K + Qz
+    assert np.abs(residual).max() < 1e-8 * np.abs(Pz).max()
+    assert np.abs(np.linalg.eigvals(Ad - Bd @ K)).max() < 1
+
+
+def test_holding_wrench_balances_gravity(scenario):
+    system = scenario.system
+    x = scenario.x_des()
+    u = system.holding_wrench(x)
+    np.testing.assert_allclose(np.array(system.f(x, u)).ravel(), 0, atol=1e-10)
+
+
+def test_at_the_goal_the_optimum_is_to_hold_still(ocp, backend):
+    sol = backend.solve(ocp.x_des, ocp.initial_guess(ocp.x_des), None)
+    assert sol.success, sol.status
+    X, U = ocp.layout.unpack(sol.w)
+    np.testing.assert_allclose(U, np.tile(ocp.u_hold, (ocp.N, 1)), atol=1e-5)
+    assert sol.objective < 1e-8
+
+
+def test_the_paper_cost_is_not_zero_at_the_goal():
+    """With u^T R u (paper-1-as-printed) holding still at the goal is not optimal: it trades sag for input."""
+    sc = load_scenario("paper-1-as-printed")
+    ocp = OptimalControlProblem(sc)
+    sol = make_backend("ipopt", ocp).solve(ocp.x_des, ocp.initial_guess(ocp.x_des), None)
+    assert sol.success
+    assert sol.objective > 1e-2
+    U = ocp.layout.unpack(sol.w)[1]
+    assert U[0][2] < ocp.u_hold[2] - 1e-2 and U[0][6] < ocp.u_hold[6] - 1e-2  # it lets the object sag
+
+
+def test_solution_satisfies_every_constraint_and_the_barrier(scenario, ocp, backend):
+    x0 = moving_state(scenario)
+    sol = backend.solve(x0, ocp.initial_guess(x0), None)
+    assert sol.success, sol.status
+    g = np.array(ca.Function("g", [ocp.nlp["x"], ocp.nlp["p"]], [ocp.nlp["g"]])(sol.w, ocp.parameters(x0))).ravel()
+    assert np.all(g >= ocp.lbg - 1e-6) and np.all(g <= ocp.ubg + 1e-6)
+    assert np.all(sol.w >= ocp.lbw) and np.all(sol.w <= ocp.ubw)
+    X, _ = ocp.layout.unpack(sol.w)
+    cs = ocp.state_set
+    rows = np.array([k in COLLISION_KINDS for k in cs.kinds])
+    gamma = scenario.controller.collision_decay
+    h = np.array([np.array(cs.function(x)).ravel()[rows] for x in X])
+    assert np.all(h[1:] >= (1 - gamma) * h[:-1] - 1e-7)
+
+
+def test_shifted_guess_keeps_the_tail_of_the_plan(ocp, scenario):
+    x0 = moving_state(scenario)
+    w = ocp.initial_guess(x0)
+    X, U = ocp.layout.unpack(w)
+    U = U + np.arange(ocp.N)[:, None]
+    w = ocp.layout.pack(X, U)
+    X2, U2 = ocp.layout.unpack(ocp.shifted_guess(w, x0))
+    np.testing.assert_allclose(U2[:-1], U[1:])
+    np.testing.assert_allclose(X2[0], x0)
