@@ -28,7 +28,12 @@ def test_metrics_of_a_short_run(result, scenario):
     assert not m.ok
     assert m.violation_points == 0 and m.fallbacks == 0
     assert m.max_abs_u <= 10
-    assert set(m.min_clearance) == {"agent1 / sphere", "agent2 / sphere", "object / sphere", "agent1 / agent2"}
+    assert set(m.min_clearance) == {
+        "agent1 / sphere",
+        "agent2 / sphere",
+        "object / sphere",
+        "agent1 / agent2",
+    }
     assert all(v > 0 for v in m.min_clearance.values())
     assert m.max_grasp_residual < 1e-8
     text = format_metrics(m)
@@ -65,6 +70,12 @@ def test_goal_reached_counts_as_converged(scenario):
 def test_plots_are_written(result, scenario, tmp_path):
     paths = plot_result(result, tmp_path, scenario)
     names = {p.name for p in paths}
-    assert {"object_errors.png", "object_velocities.png", "agent1_errors.png", "agent2_inputs.png",
-            "clearance.png", "paths_top.png"} <= names
+    assert {
+        "object_errors.png",
+        "object_velocities.png",
+        "agent1_errors.png",
+        "agent2_inputs.png",
+        "clearance.png",
+        "paths_top.png",
+    } <= names
     assert all(p.stat().st_size > 10_000 for p in paths)

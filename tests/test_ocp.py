@@ -73,8 +73,11 @@ def test_riccati_weight_solves_the_riccati_equation_and_stabilises(scenario, ocp
     assert np.linalg.eigvalsh(P)[0] > -1e-9
     Pz = P[: 2 * m, : 2 * m]
     assert np.linalg.eigvalsh(Pz)[0] > 0
-    jac = ca.Function("AB", [system.x_sym, system.u_sym],
-                      [ca.jacobian(system.f_expr, system.x_sym), ca.jacobian(system.f_expr, system.u_sym)])
+    jac = ca.Function(
+        "AB",
+        [system.x_sym, system.u_sym],
+        [ca.jacobian(system.f_expr, system.x_sym), ca.jacobian(system.f_expr, system.u_sym)],
+    )
     A, B = (np.array(v) for v in jac(ocp.x_des, ocp.u_hold))
     T = minimal_coordinates(system, ocp.x_des)
     Az, Bz = (A @ T)[: 2 * m], B[: 2 * m]
@@ -120,7 +123,9 @@ def test_solution_satisfies_every_constraint_and_the_barrier(scenario, ocp, back
     x0 = moving_state(scenario)
     sol = backend.solve(x0, ocp.initial_guess(x0), None)
     assert sol.success, sol.status
-    g = np.array(ca.Function("g", [ocp.nlp["x"], ocp.nlp["p"]], [ocp.nlp["g"]])(sol.w, ocp.parameters(x0))).ravel()
+    g = np.array(
+        ca.Function("g", [ocp.nlp["x"], ocp.nlp["p"]], [ocp.nlp["g"]])(sol.w, ocp.parameters(x0))
+    ).ravel()
     assert np.all(g >= ocp.lbg - 1e-6) and np.all(g <= ocp.ubg + 1e-6)
     assert np.all(sol.w >= ocp.lbw) and np.all(sol.w <= ocp.ubw)
     X, _ = ocp.layout.unpack(sol.w)

@@ -33,9 +33,20 @@ def test_result_file_layout(short_run, scenario):
     S = 5
     K = 1 + S * RECORD
     shapes = {
-        "t": (K,), "x": (K, system.nx), "object_pose": (K, 6), "object_velocity": (K, 6), "q": (K, system.nq),
-        "ee_pose": (K, 2, 6), "t_sample": (S,), "u": (S, system.nu), "solve_time": (S,), "solver_status": (S,),
-        "fallback": (S,), "body_center": (K, 3, 3), "body_shape": (K, 3, 3, 3), "obstacle_center": (1, 3),
+        "t": (K,),
+        "x": (K, system.nx),
+        "object_pose": (K, 6),
+        "object_velocity": (K, 6),
+        "q": (K, system.nq),
+        "ee_pose": (K, 2, 6),
+        "t_sample": (S,),
+        "u": (S, system.nu),
+        "solve_time": (S,),
+        "solver_status": (S,),
+        "fallback": (S,),
+        "body_center": (K, 3, 3),
+        "body_shape": (K, 3, 3, 3),
+        "obstacle_center": (1, 3),
         "obstacle_shape": (1, 3, 3),
     }
     for name, shape in shapes.items():

@@ -23,9 +23,11 @@ def _progress_printer(stream=sys.stderr):
         width = 30
         done = int(width * p.step / p.steps)
         bar = "#" * done + "-" * (width - done)
-        line = (f"[{bar}] step {p.step}/{p.steps}  t = {p.t:6.1f} s  solve {1e3 * p.info.solve_time:6.1f} ms"
-                f"  |e_pose| = {p.error_norm:7.4f}  wall {time.perf_counter() - start:6.1f} s"
-                + ("  FALLBACK" if p.info.fallback else ""))
+        line = (
+            f"[{bar}] step {p.step}/{p.steps}  t = {p.t:6.1f} s  solve {1e3 * p.info.solve_time:6.1f} ms"
+            f"  |e_pose| = {p.error_norm:7.4f}  wall {time.perf_counter() - start:6.1f} s"
+            + ("  FALLBACK" if p.info.fallback else "")
+        )
         if is_tty:
             stream.write("\r" + line)
             if p.step == p.steps:
@@ -45,10 +47,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     out = Path(args.out or Path("runs") / scenario.name)
-    print(f"coopmpc {__version__}: running {scenario.name} with {args.solver or scenario.controller.solver}"
-          f" for {args.duration or scenario.controller.duration} s; results in {out}/", file=sys.stderr)
-    result = simulate(scenario, solver=args.solver, duration=args.duration, out_dir=out,
-                      progress=None if args.quiet else _progress_printer())
+    print(
+        f"coopmpc {__version__}: running {scenario.name} with {args.solver or scenario.controller.solver}"
+        f" for {args.duration or scenario.controller.duration} s; results in {out}/",
+        file=sys.stderr,
+    )
+    result = simulate(
+        scenario,
+        solver=args.solver,
+        duration=args.duration,
+        out_dir=out,
+        progress=None if args.quiet else _progress_printer(),
+    )
     metrics = compute_metrics(result, scenario)
     (out / "metrics.json").write_text(json.dumps(metrics.as_dict(), indent=2))
     if not args.no_plots:
@@ -83,8 +93,10 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
     sc = load_scenario(args.file)
     s = sc.system
-    print(f"{args.file}: valid scenario '{sc.name}': {s.n_agents} agents, {len(sc.obstacles)} obstacles, "
-          f"state {s.nx}, input {s.nu}, horizon {sc.controller.intervals} x {sc.controller.h} s")
+    print(
+        f"{args.file}: valid scenario '{sc.name}': {s.n_agents} agents, {len(sc.obstacles)} obstacles, "
+        f"state {s.nx}, input {s.nu}, horizon {sc.controller.intervals} x {sc.controller.h} s"
+    )
     return 0
 
 

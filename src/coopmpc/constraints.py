@@ -116,11 +116,17 @@ def state_constraints(scenario: Scenario, system: System) -> ConstraintSet:
         if z is not None:
             obs = scenario.obstacles[z]
             Q_z = np.linalg.inv(obs.shape)
-            g = ellipsoid_separation(centers[a], shapes_inv[a], ca.DM(obs.center), ca.DM(Q_z),
-                                     trace_ratio(Q_body_local[a], Q_z))
+            g = ellipsoid_separation(
+                centers[a], shapes_inv[a], ca.DM(obs.center), ca.DM(Q_z), trace_ratio(Q_body_local[a], Q_z)
+            )
         else:
-            g = ellipsoid_separation(centers[a], shapes_inv[a], centers[b], shapes_inv[b],
-                                     trace_ratio(Q_body_local[a], Q_body_local[b]))
+            g = ellipsoid_separation(
+                centers[a],
+                shapes_inv[a],
+                centers[b],
+                shapes_inv[b],
+                trace_ratio(Q_body_local[a], Q_body_local[b]),
+            )
         add(g, 0.0, np.inf, f"clearance {pair_name(scenario, pair)}", kind)
     theta_max = scenario.theta_max
     if "theta" in scenario.task:
@@ -145,7 +151,9 @@ def state_constraints(scenario: Scenario, system: System) -> ConstraintSet:
     return ConstraintSet(fn, np.array(lo, float), np.array(hi, float), names, kinds)
 
 
-def input_constraints(scenario: Scenario, system: System) -> tuple[np.ndarray, np.ndarray, ConstraintSet | None]:
+def input_constraints(
+    scenario: Scenario, system: System
+) -> tuple[np.ndarray, np.ndarray, ConstraintSet | None]:
     """The input set U: box bounds on u, and for ``input_set: torque`` the joint torques.
 
     ``box``: ``|u_ij| <= u_max_j`` (the paper's scenarios). ``torque``: the joint torques
@@ -183,7 +191,8 @@ def state_constraint_report(scenario: Scenario, x: np.ndarray) -> list[str]:
     kinds = np.array(cs.kinds)
     on_bound = (kinds == "joint") & ((g == cs.lower) | (g == cs.upper))
     messages += [
-        f"{cs.names[k]} = {g[k]:.6g} is on its bound [{cs.lower[k]:.6g}, {cs.upper[k]:.6g}]; joint bounds are strict"
+        f"{cs.names[k]} = {g[k]:.6g} is on its bound [{cs.lower[k]:.6g}, {cs.upper[k]:.6g}]; "
+        "joint bounds are strict"
         for k in np.nonzero(on_bound)[0]
     ]
     return messages

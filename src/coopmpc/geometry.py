@@ -52,9 +52,7 @@ def rot_axis(axis: np.ndarray, a: Expr) -> Expr:
     """Rotation by angle a about a fixed unit axis (Rodrigues' formula)."""
     k = np.asarray(axis, dtype=float)
     k = k / np.linalg.norm(k)
-    K = ca.DM(
-        [[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]]
-    )
+    K = ca.DM([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
     return ca.DM.eye(3) + ca.sin(a) * K + (1 - ca.cos(a)) * (K @ K)
 
 
@@ -159,8 +157,11 @@ def ellipsoid_signed_distance(
 
     norm = np.linalg.norm(d, axis=-1, keepdims=True)
     starts = [np.where(norm > 1e-12, d / np.maximum(norm, 1e-300), np.array([1.0, 0, 0]))]
-    starts += [np.broadcast_to(np.eye(3)[k], d.shape) * np.where(
-        np.einsum("...i,i->...", d, np.eye(3)[k])[..., None] >= 0, 1.0, -1.0) for k in range(3)]
+    starts += [
+        np.broadcast_to(np.eye(3)[k], d.shape)
+        * np.where(np.einsum("...i,i->...", d, np.eye(3)[k])[..., None] >= 0, 1.0, -1.0)
+        for k in range(3)
+    ]
     best = None
     for u in starts:
         u = np.array(u, dtype=float)

@@ -19,9 +19,12 @@ from the measured state on (a discrete-time control barrier function, as in Zeng
 Zhang and Sreenath, "Safety-critical MPC with discrete-time control barrier
 functions", 2021). It implies ``h >= 0`` at every node and limits the speed of
 approach to an obstacle to what the short horizon can still brake; without it
-(``null``) the plain ``h(x_k) >= 0`` of the paper is used. ``V = e^T P e`` with P either the discrete Riccati matrix of the system
+(``null``) the plain ``h(x_k) >= 0`` of the paper is used. The path constraints are
+also checked at the interior RK4 substep states, and tightened by ``backoff``.
+
+Terminal cost ``V = e^T P e`` with P either the discrete Riccati matrix of the system
 linearised at the goal (``P: riccati``, see :func:`riccati_terminal_weight`), or as
-given.
+given; an optional terminal set ``e^T P e <= terminal_alpha``.
 """
 
 from __future__ import annotations
@@ -71,8 +74,11 @@ def minimal_coordinates(system: System, x_des: np.ndarray) -> np.ndarray:
     K = (dq/dt)/(dv_O) (dv_O/dx_O_dot) = (df_3/dv_O) J_Or at the goal.
     """
     m = system.m
-    A = np.array(ca.Function("A", [system.x_sym, system.u_sym],
-                             [ca.jacobian(system.f_expr, system.x_sym)])(x_des, np.zeros(system.nu)))
+    A = np.array(
+        ca.Function("A", [system.x_sym, system.u_sym], [ca.jacobian(system.f_expr, system.x_sym)])(
+            x_des, np.zeros(system.nu)
+        )
+    )
     dq_dv = A[2 * m :, m : 2 * m]
     dxO_dv = A[:m, m : 2 * m]  # J_Or^-1
     K = dq_dv @ np.linalg.inv(dxO_dv)
@@ -97,8 +103,11 @@ def riccati_terminal_weight(
     cost-to-go of the OCP's own cost near the goal.
     """
     m = system.m
-    jac = ca.Function("AB", [system.x_sym, system.u_sym],
-                      [ca.jacobian(system.f_expr, system.x_sym), ca.jacobian(system.f_expr, system.u_sym)])
+    jac = ca.Function(
+        "AB",
+        [system.x_sym, system.u_sym],
+        [ca.jacobian(system.f_expr, system.x_sym), ca.jacobian(system.f_expr, system.u_sym)],
+    )
     A, B = (np.array(v) for v in jac(x_des, u_des))
     T = minimal_coordinates(system, x_des)
     Az, Bz = (A @ T)[: 2 * m], B[: 2 * m]
@@ -246,8 +255,10 @@ class OptimalControlProblem:
     def initial_guess(self, x0: np.ndarray) -> np.ndarray:
         """A cold start: hold the measured state with the holding wrench."""
         X = np.tile(x0, (self.N + 1, 1))
-        U = np.tile(np.clip(self.u_hold, self.lbw[self.layout.u_index(0)], self.ubw[self.layout.u_index(0)]),
-                    (self.N, 1))
+        U = np.tile(
+            np.clip(self.u_hold, self.lbw[self.layout.u_index(0)], self.ubw[self.layout.u_index(0)]),
+            (self.N, 1),
+        )
         return self.layout.pack(X, U)
 
     def shifted_guess(self, w: np.ndarray, x0: np.ndarray) -> np.ndarray:

@@ -20,8 +20,21 @@ from typing import Any
 import numpy as np
 
 ARRAYS = (
-    "t", "x", "object_pose", "object_velocity", "q", "ee_pose", "t_sample", "u", "solve_time",
-    "solver_status", "fallback", "iterations", "body_center", "body_shape", "obstacle_center",
+    "t",
+    "x",
+    "object_pose",
+    "object_velocity",
+    "q",
+    "ee_pose",
+    "t_sample",
+    "u",
+    "solve_time",
+    "solver_status",
+    "fallback",
+    "iterations",
+    "body_center",
+    "body_shape",
+    "obstacle_center",
     "obstacle_shape",
 )
 

@@ -206,9 +206,7 @@ def time_derivative(expr: ca.SX, q: ca.SX, qdot: ca.SX) -> ca.SX:
     return ca.reshape(ca.jtimes(flat, q, qdot), expr.shape[0], expr.shape[1])
 
 
-def task_space_dynamics(
-    J: ca.SX, J_dot: ca.SX, B: ca.SX, N: ca.SX, g_q: ca.SX
-) -> tuple[ca.SX, ca.SX, ca.SX]:
+def task_space_dynamics(J: ca.SX, J_dot: ca.SX, B: ca.SX, N: ca.SX, g_q: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
     """Task-space M_i, C_i, g_i of eq. (manipulator task space dynamics).
 
     ``M = (J B^-1 J^T)^-1``, ``C = M (J B^-1 N - J_dot) J^-1``,
@@ -239,9 +237,7 @@ def base_joints(dofs: list[str], link: Link) -> list[Joint]:
     """
     order = list(BASE_DOFS)
     if [d for d in order if d in dofs] != list(dofs) or len(set(dofs)) != len(dofs):
-        raise ValueError(
-            f"base dofs {dofs} must be a subset of {order} in that order"
-        )
+        raise ValueError(f"base dofs {dofs} must be a subset of {order} in that order")
     joints = []
     for k, name in enumerate(dofs):
         kind, axis = BASE_DOFS[name]

@@ -175,7 +175,9 @@ class AgentSpec(Strict):
     base: BaseSpec
     arm: ArmSpec
     body: BodySpec
-    grasp: Origin = Field(description="pose of the end-effector in the object frame (xyz, x-y-z euler in rpy)")
+    grasp: Origin = Field(
+        description="pose of the end-effector in the object frame (xyz, x-y-z euler in rpy)"
+    )
     q0: list[float]
     q_des: list[float]
     bounds: Bounds
@@ -275,7 +277,11 @@ class Scenario(Strict):
             if isinstance(v, list) and len(v) != size:
                 raise ValueError(f"controller.weights.{key} has {len(v)} entries; it needs {size}")
         for i, a in enumerate(self.agents):
-            n = len(a.base.dofs) + sum(j.type != "fixed" for j in a.arm.joints or []) if a.arm.joints else None
+            n = (
+                len(a.base.dofs) + sum(j.type != "fixed" for j in a.arm.joints or [])
+                if a.arm.joints
+                else None
+            )
             where = f"agents[{i}] ({a.name})"
             if n is not None and n != m:
                 raise ValueError(
@@ -288,7 +294,9 @@ class Scenario(Strict):
                     raise ValueError(f"{where}.{key} has {len(getattr(a, key))} entries; it needs {nq}")
             for key, size in (("q_lower", nq), ("q_upper", nq), ("qdot_max", nq), ("u_max", m)):
                 if len(getattr(a.bounds, key)) != size:
-                    raise ValueError(f"{where}.bounds.{key} has {len(getattr(a.bounds, key))}; it needs {size}")
+                    raise ValueError(
+                        f"{where}.bounds.{key} has {len(getattr(a.bounds, key))}; it needs {size}"
+                    )
         return self
 
     @property
@@ -319,11 +327,13 @@ class Scenario(Strict):
 
 
 def _agent(spec: AgentSpec, gravity: Vec3, base_dir: Path) -> Agent:
-    base_link = Link("base", spec.base.mass, (0.0, 0.0, 0.0),
-                     tuple(map(tuple, _spd(spec.base.inertia, "inertia"))))
+    base_link = Link(
+        "base", spec.base.mass, (0.0, 0.0, 0.0), tuple(map(tuple, _spd(spec.base.inertia, "inertia")))
+    )
     joints = base_joints(list(spec.base.dofs), base_link)
-    joints.append(Joint("mount", "fixed", Link("mount"), origin_xyz=spec.base.mount.xyz,
-                        origin_rpy=spec.base.mount.rpy))
+    joints.append(
+        Joint("mount", "fixed", Link("mount"), origin_xyz=spec.base.mount.xyz, origin_rpy=spec.base.mount.rpy)
+    )
     if spec.arm.joints is not None:
         for j in spec.arm.joints:
             joints.append(Joint(j.name, j.type, j.link.link(j.name), j.axis, j.origin.xyz, j.origin.rpy))
@@ -423,7 +433,8 @@ def check_physics(scenario: Scenario, source: str = "") -> None:
             if err > GRASP_TOLERANCE:
                 key = "q0" if label == "initial" else "q_des"
                 q_fix, res = system.inverse_kinematics(
-                    scenario.object_pose0 if label == "initial" else scenario.object_pose_des, x[2 * system.m :]
+                    scenario.object_pose0 if label == "initial" else scenario.object_pose_des,
+                    x[2 * system.m :],
                 )
                 hint = (
                     f"; joints consistent with the object pose would be "
@@ -439,4 +450,3 @@ def check_physics(scenario: Scenario, source: str = "") -> None:
             problems.append(f"{label} state: {msg}")
     if problems:
         raise ScenarioError(f"scenario {source} is invalid:\n  " + "\n  ".join(problems))
-

@@ -85,7 +85,11 @@ class _Recorder:
             centers = np.array(centers).reshape(n_b, K, 3).transpose(1, 0, 2)
             shapes = np.array(shapes).reshape(n_b, 3, K, 3).transpose(2, 0, 1, 3)
         else:
-            ee, centers, shapes = np.zeros((0, sys_.n_agents, 6)), np.zeros((0, n_b, 3)), np.zeros((0, n_b, 3, 3))
+            ee, centers, shapes = (
+                np.zeros((0, sys_.n_agents, 6)),
+                np.zeros((0, n_b, 3)),
+                np.zeros((0, n_b, 3, 3)),
+            )
         obs = self.scenario.obstacles
         infos = [s[1] for s in self.samples]
         arrays = {
@@ -106,13 +110,20 @@ class _Recorder:
             "obstacle_center": np.array([o.center for o in obs], float).reshape(-1, 3),
             "obstacle_shape": np.array([o.shape for o in obs], float).reshape(-1, 3, 3),
         }
-        meta = {**self.meta, "complete": complete, "status": status, "wall_time": wall,
-                "samples_done": len(self.samples)}
+        meta = {
+            **self.meta,
+            "complete": complete,
+            "status": status,
+            "wall_time": wall,
+            "samples_done": len(self.samples),
+        }
         return Result(arrays, meta)
 
 
 def _solver_options_json(options: dict[str, Any]) -> dict[str, Any]:
-    return {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in options.items()}
+    return {
+        k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in options.items()
+    }
 
 
 def _raise_interrupt(signum: int, frame: Any) -> None:
@@ -202,5 +213,3 @@ def simulate(
     if out_path is not None:
         result.save(out_path)
     return result
-
-

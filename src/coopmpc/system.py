@@ -260,7 +260,7 @@ class System:
         self.energy = ca.Function("energy", [x], [energy], ["x"], ["E"])
         self.qdot = ca.Function("qdot", [x], [f3], ["x"], ["qdot"])
         self.grasp_residual = ca.Function("grasp_residual", [x], [ca.vertcat(*residuals)], ["x"], ["r"])
-        ee = [ca.vertcat(p, rotation_to_euler(R)) for p, R in zip(p_Es, R_Es)]
+        ee = [ca.vertcat(p, rotation_to_euler(R)) for p, R in zip(p_Es, R_Es, strict=False)]
         self.ee_pose = ca.Function("ee_pose", [q], [ca.horzcat(*ee).T], ["q"], ["pose"])
         self.bodies = ca.Function(
             "bodies",

@@ -172,14 +172,23 @@ def format_metrics(m: Metrics) -> str:
     rows += [(f"min det(J^T J) {k}", f"{v:.4g}") for k, v in m.min_det_JtJ.items()]
     rows += [
         ("max |u|", f"{m.max_abs_u:.4g} ({m.u_bound_violations} samples beyond the bound)"),
-        ("max |qdot|", ", ".join(f"{k.split('.')[-1]} {v:.3g}" for k, v in list(m.max_abs_qdot.items())[:4])
-         + (" ..." if len(m.max_abs_qdot) > 4 else "")),
-        ("constraint violations", f"{m.violation_points} recorded points"
-         + (": " + ", ".join(f"{k} x{v}" for k, v in m.violations.items()) if m.violations else "")),
+        (
+            "max |qdot|",
+            ", ".join(f"{k.split('.')[-1]} {v:.3g}" for k, v in list(m.max_abs_qdot.items())[:4])
+            + (" ..." if len(m.max_abs_qdot) > 4 else ""),
+        ),
+        (
+            "constraint violations",
+            f"{m.violation_points} recorded points"
+            + (": " + ", ".join(f"{k} x{v}" for k, v in m.violations.items()) if m.violations else ""),
+        ),
         ("max grasp residual", f"{m.max_grasp_residual:.3g}"),
         ("fallbacks", str(m.fallbacks)),
-        ("solve time median / p95 / max", f"{1e3 * m.solve_time_median:.1f} / {1e3 * m.solve_time_p95:.1f} / "
-         f"{1e3 * m.solve_time_max:.1f} ms"),
+        (
+            "solve time median / p95 / max",
+            f"{1e3 * m.solve_time_median:.1f} / {1e3 * m.solve_time_p95:.1f} / "
+            f"{1e3 * m.solve_time_max:.1f} ms",
+        ),
         ("samples, wall time", f"{m.samples}, {m.wall_time:.1f} s"),
         ("verdict", "OK" if m.ok else "NOT OK"),
     ]

@@ -23,8 +23,20 @@ from coopmpc.analysis.metrics import clearances, scenario_of  # noqa: E402
 from coopmpc.result import Result  # noqa: E402
 from coopmpc.scenario import Scenario  # noqa: E402
 
-UNITS = {"x": "m", "y": "m", "z": "m", "phi": "rad", "theta": "rad", "psi": "rad",
-         "vx": "m/s", "vy": "m/s", "vz": "m/s", "wx": "rad/s", "wy": "rad/s", "wz": "rad/s"}
+UNITS = {
+    "x": "m",
+    "y": "m",
+    "z": "m",
+    "phi": "rad",
+    "theta": "rad",
+    "psi": "rad",
+    "vx": "m/s",
+    "vy": "m/s",
+    "vz": "m/s",
+    "wx": "rad/s",
+    "wy": "rad/s",
+    "wz": "rad/s",
+}
 
 
 def _coordinate_unit(name: str) -> str:
@@ -86,21 +98,41 @@ def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None =
     err = _wrap(X[:, :m] - x_des[:m], rot)
     pos = [k for k, r in enumerate(rot) if not r]
     ang = [k for k, r in enumerate(rot) if r]
-    _time_series(axes[0], t, err[:, pos], [f"{system.task[k]} error" for k in pos], "position error [m]",
-                 f"{title_run}: object pose error x_O - x_O,des")
+    _time_series(
+        axes[0],
+        t,
+        err[:, pos],
+        [f"{system.task[k]} error" for k in pos],
+        "position error [m]",
+        f"{title_run}: object pose error x_O - x_O,des",
+    )
     if ang:
-        _time_series(axes[1], t, err[:, ang], [f"{system.task[k]} error" for k in ang], "angle error [rad]", "")
+        _time_series(
+            axes[1], t, err[:, ang], [f"{system.task[k]} error" for k in ang], "angle error [rad]", ""
+        )
     else:
         axes[1].set_visible(False)
     paths.append(_save(fig, out / "object_errors.png"))
 
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     vn = names[m : 2 * m]
-    _time_series(axes[0], t, X[:, m : 2 * m][:, pos], [vn[k].split(".")[-1] for k in pos], "velocity [m/s]",
-                 f"{title_run}: object velocity v_O")
+    _time_series(
+        axes[0],
+        t,
+        X[:, m : 2 * m][:, pos],
+        [vn[k].split(".")[-1] for k in pos],
+        "velocity [m/s]",
+        f"{title_run}: object velocity v_O",
+    )
     if ang:
-        _time_series(axes[1], t, X[:, m : 2 * m][:, ang], [vn[k].split(".")[-1] for k in ang],
-                     "angular velocity [rad/s]", "")
+        _time_series(
+            axes[1],
+            t,
+            X[:, m : 2 * m][:, ang],
+            [vn[k].split(".")[-1] for k in ang],
+            "angular velocity [rad/s]",
+            "",
+        )
     else:
         axes[1].set_visible(False)
     paths.append(_save(fig, out / "object_velocities.png"))
@@ -114,10 +146,22 @@ def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None =
         base = [k for k, n in enumerate(qn) if n.startswith("base_")]
         arm = [k for k, n in enumerate(qn) if not n.startswith("base_")]
         fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-        _time_series(axes[0], t, e[:, base], [f"{qn[k]} error" for k in base],
-                     "vehicle error [m or rad]", f"{title_run}: {agent.name} vehicle errors q - q_des")
-        _time_series(axes[1], t, e[:, arm], [f"{qn[k]} error" for k in arm], "arm joint error [rad]",
-                     f"{agent.name} arm errors")
+        _time_series(
+            axes[0],
+            t,
+            e[:, base],
+            [f"{qn[k]} error" for k in base],
+            "vehicle error [m or rad]",
+            f"{title_run}: {agent.name} vehicle errors q - q_des",
+        )
+        _time_series(
+            axes[1],
+            t,
+            e[:, arm],
+            [f"{qn[k]} error" for k in arm],
+            "arm joint error [rad]",
+            f"{agent.name} arm errors",
+        )
         paths.append(_save(fig, out / f"{agent.name}_errors.png"))
 
         fig, ax = plt.subplots(figsize=(8, 4.5))
@@ -125,8 +169,12 @@ def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None =
         u_max = np.asarray(scenario.agents[i].bounds.u_max)
         for k, name in enumerate(u_names[cols]):
             if len(ts):
-                ax.step(np.append(ts, ts[-1] + scenario.controller.h), np.append(result.u[:, cols][:, k],
-                        result.u[-1, cols][k]), where="post", label=name.split(".")[-1])
+                ax.step(
+                    np.append(ts, ts[-1] + scenario.controller.h),
+                    np.append(result.u[:, cols][:, k], result.u[-1, cols][k]),
+                    where="post",
+                    label=name.split(".")[-1],
+                )
         for b in np.unique(u_max):
             ax.axhline(b, color="r", ls="--", lw=1)
             ax.axhline(-b, color="r", ls="--", lw=1)
@@ -159,27 +207,51 @@ def plot_paths(result: Result, path: str | Path, scenario: Scenario, snapshots: 
     """Top-down view: object and base paths, obstacles, bodies at a few instants."""
     system = scenario.system
     fig, ax = plt.subplots(figsize=(7.5, 7.5))
-    for z, obs in enumerate(scenario.obstacles):
-        ax.add_patch(_ellipse_xy(result.obstacle_center[z], result.obstacle_shape[z], color="0.3", alpha=0.5,
-                                 label="obstacle" if z == 0 else None))
+    for z, _obs in enumerate(scenario.obstacles):
+        ax.add_patch(
+            _ellipse_xy(
+                result.obstacle_center[z],
+                result.obstacle_shape[z],
+                color="0.3",
+                alpha=0.5,
+                label="obstacle" if z == 0 else None,
+            )
+        )
     K = len(result.t)
     idx = np.unique(np.linspace(0, K - 1, snapshots).astype(int)) if K else []
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for k in idx:
         for b in range(system.n_bodies):
             is_obj = b == system.n_agents
-            ax.add_patch(_ellipse_xy(result.body_center[k, b], result.body_shape[k, b], fill=False,
-                                     ec="k" if is_obj else colors[b % len(colors)], lw=0.8, alpha=0.6,
-                                     ls="-" if is_obj else "--"))
-        ax.annotate(f"{result.t[k]:.0f} s", result.object_pose[k, :2], fontsize=7, xytext=(4, 4),
-                    textcoords="offset points")
+            ax.add_patch(
+                _ellipse_xy(
+                    result.body_center[k, b],
+                    result.body_shape[k, b],
+                    fill=False,
+                    ec="k" if is_obj else colors[b % len(colors)],
+                    lw=0.8,
+                    alpha=0.6,
+                    ls="-" if is_obj else "--",
+                )
+            )
+        ax.annotate(
+            f"{result.t[k]:.0f} s",
+            result.object_pose[k, :2],
+            fontsize=7,
+            xytext=(4, 4),
+            textcoords="offset points",
+        )
     ax.plot(result.object_pose[:, 0], result.object_pose[:, 1], "k-", lw=2, label="object")
     for i, agent in enumerate(system.agents):
         names = agent.chain.joint_names
         q = result.q[:, system.q_slices[i]]
         if "base_x" in names and "base_y" in names:
-            ax.plot(q[:, names.index("base_x")], q[:, names.index("base_y")], color=colors[i % len(colors)],
-                    label=f"{agent.name} base (bodies dashed)")
+            ax.plot(
+                q[:, names.index("base_x")],
+                q[:, names.index("base_y")],
+                color=colors[i % len(colors)],
+                label=f"{agent.name} base (bodies dashed)",
+            )
     goal = scenario.object_pose_des
     ax.plot(goal[0], goal[1], "g*", ms=14, label="goal")
     ax.plot(result.object_pose[0, 0], result.object_pose[0, 1], "ko", label="start")

@@ -54,8 +54,12 @@ def register(name: str) -> Callable:
     return wrap
 
 
-def make_backend(name: str, ocp: OptimalControlProblem, options: dict[str, Any] | None = None,
-                 time_limit: float | None = None) -> Backend:
+def make_backend(
+    name: str,
+    ocp: OptimalControlProblem,
+    options: dict[str, Any] | None = None,
+    time_limit: float | None = None,
+) -> Backend:
     """Build the named back-end for an OCP."""
     if name not in BACKENDS:
         raise ValueError(f"unknown solver '{name}'; available: {sorted(BACKENDS)}")

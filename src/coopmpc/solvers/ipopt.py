@@ -51,8 +51,15 @@ class IpoptBackend:
         try:
             out = self.solver(**args)
         except RuntimeError as e:  # evaluation errors (NaN in the model) come as exceptions
-            return Solution(w_guess, np.zeros(len(ocp.lbg)), False, f"error: {e}", 0,
-                            time.perf_counter() - start, float("nan"))
+            return Solution(
+                w_guess,
+                np.zeros(len(ocp.lbg)),
+                False,
+                f"error: {e}",
+                0,
+                time.perf_counter() - start,
+                float("nan"),
+            )
         elapsed = time.perf_counter() - start
         stats = self.solver.stats()
         w = np.array(out["x"]).ravel()
