@@ -122,6 +122,11 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("check", help="validate a scenario file")
     p.add_argument("file")
     p.set_defaults(func=_cmd_check)
+    from coopmpc import bench
+
+    p = sub.add_parser("bench", help="benchmark scenarios and solver back-ends (one table)")
+    bench.add_arguments(p)
+    p.set_defaults(func=bench.run_from_args)
     args = parser.parse_args(argv)
     from coopmpc.scenario import ScenarioError
 

@@ -203,7 +203,7 @@ def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None =
     return paths
 
 
-def plot_paths(result: Result, path: str | Path, scenario: Scenario, snapshots: int = 6) -> Path:
+def plot_paths(result: Result, path: str | Path, scenario: Scenario, snapshots: int = 7) -> Path:
     """Top-down view: object and base paths, obstacles, bodies at a few instants."""
     system = scenario.system
     fig, ax = plt.subplots(figsize=(7.5, 7.5))
@@ -218,7 +218,10 @@ def plot_paths(result: Result, path: str | Path, scenario: Scenario, snapshots: 
             )
         )
     K = len(result.t)
-    idx = np.unique(np.linspace(0, K - 1, snapshots).astype(int)) if K else []
+    # snapshots evenly spaced along the object's path (not in time: it rests at the goal)
+    step = np.linalg.norm(np.diff(result.object_pose[:, :2], axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(step)])
+    idx = np.unique(np.searchsorted(arc, np.linspace(0, arc[-1], snapshots)).clip(0, K - 1)) if K else []
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for k in idx:
         for b in range(system.n_bodies):
