@@ -57,13 +57,13 @@ class ConstraintSet:
     kinds: list[str]
 
     def tightened(self, backoff: float) -> tuple[np.ndarray, np.ndarray]:
-        """Bounds moved inwards by ``backoff`` times max(|bound|, 1): a margin for the
-        mismatch between the prediction and the plant and for the motion between the
-        points where the OCP checks them."""
+        """Bounds moved inwards by ``backoff * |bound|`` (by ``backoff`` for a zero bound, such
+        as a clearance): a margin for the mismatch between the prediction and the plant
+        and for the motion between the points where the OCP checks them."""
         lo, hi = self.lower.copy(), self.upper.copy()
         fin_lo, fin_hi = np.isfinite(lo), np.isfinite(hi)
-        lo[fin_lo] += backoff * np.maximum(np.abs(lo[fin_lo]), 1)
-        hi[fin_hi] -= backoff * np.maximum(np.abs(hi[fin_hi]), 1)
+        lo[fin_lo] += backoff * np.where(lo[fin_lo] == 0, 1.0, np.abs(lo[fin_lo]))
+        hi[fin_hi] -= backoff * np.where(hi[fin_hi] == 0, 1.0, np.abs(hi[fin_hi]))
         return lo, hi
 
     def violations(self, g: np.ndarray, tol: float = 0.0) -> list[tuple[str, float, float, float]]:

@@ -166,8 +166,9 @@ class OptimalControlProblem:
     """The NLP of one NMPC step, built once: ``min_w J(w; p)  s.t.  lbg <= g(w; p) <= ubg``.
 
     Parameters ``p = [x(t_i), x_des, u_ref]``. Attributes: ``nlp`` (dict for
-    ``nlpsol``), ``lbw, ubw, lbg, ubg``, ``layout``, ``F`` (the RK4 step),
-    ``equality`` (per constraint), ``P``, ``u_ref``, ``x_des``.
+    ``nlpsol``, SX), ``lbw, ubw, lbg, ubg``, ``layout``, ``F`` (the RK4 step),
+    ``equality`` (per constraint), ``ng_stage`` (stage-wise constraint counts, see
+    :meth:`transcribe`), ``P``, ``u_ref``, ``x_des``.
     """
 
     def __init__(self, scenario: Scenario, system: System | None = None) -> None:
@@ -183,6 +184,11 @@ class OptimalControlProblem:
         self.u_ref = self.u_hold if w.input_cost == "offset" else np.zeros(nu)
         self.Q, self.R = _diag(w.Q, nx), _diag(w.R, nu)
         if w.P == "riccati":
+            if w.input_cost != "offset":
+                raise ValueError(
+                    "controller.weights.P: 'riccati' needs input_cost 'offset' (the goal is an equilibrium "
+                    "of the cost only then); give P as 'Q', a number or a list instead"
+                )
             self.P = riccati_terminal_weight(system, self.x_des, self.u_hold, self.Q, self.R, self.h)
         elif w.P == "Q":
             self.P = self.Q.copy()
@@ -192,61 +198,103 @@ class OptimalControlProblem:
         self.state_set: ConstraintSet = state_constraints(scenario, system)
         u_lo, u_hi, self.torque_set = input_constraints(scenario, system)
 
-        W = ca.SX.sym("w", self.layout.nw)
-        p = ca.SX.sym("p", 2 * nx + nu)
-        x0, xd, ur = p[:nx], p[nx : 2 * nx], p[2 * nx :]
-        Xs = [W[self.layout.x_index(k)] for k in range(N + 1)]
-        Us = [W[self.layout.u_index(k)] for k in range(N)]
-        Qd, Rd, Pd = ca.DM(self.Q), ca.DM(self.R), ca.DM(self.P)
-        J = 0
-        g, lbg, ubg, eq = [Xs[0] - x0], [np.zeros(nx)], [np.zeros(nx)], [True] * nx
-        ns = len(self.state_set.lower)
-        gamma = ctrl.collision_decay
-        barrier = np.array([k in COLLISION_KINDS for k in self.state_set.kinds], float)
-        s_lo, s_hi = self.state_set.tightened(ctrl.backoff)
-        node_lo = s_lo.copy()
-        if gamma is not None:  # (h_{k+1} - lo) >= (1 - gamma) (h_k - lo) on the barrier rows
-            node_lo[barrier > 0] = gamma * s_lo[barrier > 0]
-        for k in range(N):
-            e, du = Xs[k] - xd, Us[k] - ur
-            J += self.h * (e.T @ Qd @ e + du.T @ Rd @ du)
-            if self.torque_set is not None:
-                g.append(self.torque_set.function(Xs[k], Us[k]))
-                lbg.append(self.torque_set.lower)
-                ubg.append(self.torque_set.upper)
-                eq += [False] * len(self.torque_set.lower)
-            x_next, x_sub = self.F(Xs[k], Us[k])
-            g.append(Xs[k + 1] - x_next)
-            lbg.append(np.zeros(nx))
-            ubg.append(np.zeros(nx))
-            eq += [True] * nx
-            for j in range(ctrl.rk_substeps - 1):  # between the nodes, from the prediction
-                g.append(self.state_set.function(x_sub[:, j]))
-                lbg.append(s_lo)
-                ubg.append(s_hi)
-                eq += [False] * ns
-            g_next = self.state_set.function(Xs[k + 1])
-            if gamma is not None:  # discrete-time barrier: h(x_{k+1}) >= (1 - gamma) h(x_k)
-                g_next = g_next - (1 - gamma) * ca.DM(barrier) * self.state_set.function(Xs[k])
-            g.append(g_next)
-            lbg.append(node_lo)
-            ubg.append(s_hi)
-            eq += [False] * ns
-        eN = Xs[N] - xd
-        J += eN.T @ Pd @ eN
-        if w.terminal_alpha is not None:
-            g.append(eN.T @ Pd @ eN)
-            lbg.append([-np.inf])
-            ubg.append([w.terminal_alpha])
-            eq.append(False)
-        self.nlp = {"x": W, "p": p, "f": J, "g": ca.vertcat(*g)}
-        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
-        self.equality = eq
+        self._gamma = ctrl.collision_decay
+        self._barrier = np.array(
+            [self._gamma is not None and k in COLLISION_KINDS for k in self.state_set.kinds], bool
+        )
+        self._s_lo, self._s_hi = self.state_set.tightened(ctrl.backoff)
+        self.nlp, self.lbg, self.ubg, self.equality, self.ng_stage = self.transcribe(ca.SX)
         lbw, ubw = np.full(self.layout.nw, -np.inf), np.full(self.layout.nw, np.inf)
         for k in range(N):
             lbw[self.layout.u_index(k)], ubw[self.layout.u_index(k)] = u_lo, u_hi
         self.lbw, self.ubw = lbw, ubw
-        self.objective = ca.Function("J", [W, p], [J])
+        self.objective = ca.Function("J", [self.nlp["x"], self.nlp["p"]], [self.nlp["f"]])
+
+    def transcribe(self, sym: type = ca.SX) -> tuple[dict, np.ndarray, np.ndarray, list[bool], list[int]]:
+        """The NLP with ``sym`` (SX: every function inlined; MX: calls to F and the constraints).
+
+        Constraint order is stage-wise, ``[gap_0, c_0, gap_1, c_1, ..., gap_{N-1}, c_{N-1}, c_N]``
+        with ``gap_k = x_{k+1} - F(x_k, u_k)`` and ``c_k`` depending on ``(x_k, u_k)`` only:
+        ``x_0 - x(t_i)`` (k = 0) or the path constraints of x_k (k > 0), the torques, the path
+        constraints at the interior substeps, and the barrier rows
+        ``h(F(x_k, u_k)) - (1 - gamma) h(x_k)``. Returns
+        ``(nlp, lbg, ubg, equality, ng_stage)`` with ``ng_stage[k] = len(c_k)``.
+        """
+        nx, nu, N = self.system.nx, self.system.nu, self.N
+        W = sym.sym("w", self.layout.nw)
+        p = sym.sym("p", 2 * nx + nu)
+        x0, xd, ur = p[:nx], p[nx : 2 * nx], p[2 * nx :]
+        Xs = [W[self.layout.x_index(k)] for k in range(N + 1)]
+        Us = [W[self.layout.u_index(k)] for k in range(N)]
+        Qd, Rd, Pd = ca.DM(self.Q), ca.DM(self.R), ca.DM(self.P)
+        barrier, s_lo, s_hi, gamma = self._barrier, self._s_lo, self._s_hi, self._gamma
+        node = ~barrier  # rows checked plainly at the nodes (all, without the barrier)
+        rows: list[tuple] = []  # (expr, lower, upper, equality)
+        ng_stage = []
+        J = 0
+        for k in range(N + 1):
+            start = len(rows)
+            if k < N:
+                x_next, x_sub = self.F(Xs[k], Us[k])
+                rows.append((Xs[k + 1] - x_next, np.zeros(nx), np.zeros(nx), True))
+                gap_rows = 1
+            else:
+                gap_rows = 0
+            if k == 0:
+                rows.append((Xs[0] - x0, np.zeros(nx), np.zeros(nx), True))
+            else:
+                rows.append(
+                    (
+                        self.state_set.function(Xs[k])[np.nonzero(node)[0].tolist()],
+                        s_lo[node],
+                        s_hi[node],
+                        False,
+                    )
+                )
+            if k < N:
+                if self.torque_set is not None:
+                    rows.append(
+                        (
+                            self.torque_set.function(Xs[k], Us[k]),
+                            self.torque_set.lower,
+                            self.torque_set.upper,
+                            False,
+                        )
+                    )
+                substeps = self.scenario.controller.rk_substeps
+                idx = np.nonzero(barrier)[0].tolist()
+                h_now = self.state_set.function(Xs[k])[idx] if idx else None
+                for j in range(substeps - 1):  # between the nodes
+                    g_sub = self.state_set.function(x_sub[:, j])
+                    rows.append((g_sub[np.nonzero(node)[0].tolist()], s_lo[node], s_hi[node], False))
+                    if idx:  # the barrier at the substep, with the decay of its fraction of h
+                        gamma_j = 1 - (1 - gamma) ** ((j + 1) / substeps)
+                        rows.append(
+                            (
+                                g_sub[idx] - (1 - gamma_j) * h_now,
+                                gamma_j * s_lo[barrier],
+                                s_hi[barrier],
+                                False,
+                            )
+                        )
+                if idx:  # (h_{k+1} - lo) >= (1 - gamma) (h_k - lo)
+                    h_next = self.state_set.function(x_next)[idx]
+                    rows.append((h_next - (1 - gamma) * h_now, gamma * s_lo[barrier], s_hi[barrier], False))
+                e, du = Xs[k] - xd, Us[k] - ur
+                J += self.h * (e.T @ Qd @ e + du.T @ Rd @ du)
+            else:
+                eN = Xs[N] - xd
+                J += eN.T @ Pd @ eN
+                alpha = self.scenario.controller.weights.terminal_alpha
+                if alpha is not None:
+                    rows.append((eN.T @ Pd @ eN, np.array([-np.inf]), np.array([alpha]), False))
+            sizes = [r[0].shape[0] for r in rows[start:]]
+            ng_stage.append(sum(sizes[gap_rows:]))
+        g = ca.vertcat(*[r[0] for r in rows])
+        lbg = np.concatenate([r[1] for r in rows])
+        ubg = np.concatenate([r[2] for r in rows])
+        eq = [r[3] for r in rows for _ in range(r[0].shape[0])]
+        return {"x": W, "p": p, "f": J, "g": g}, lbg, ubg, eq, ng_stage
 
     def parameters(self, x0: np.ndarray) -> np.ndarray:
         """p for a measured state."""

@@ -77,6 +77,13 @@ class Origin(Strict):
     rpy: Vec3 = (0.0, 0.0, 0.0)
 
 
+class GraspSpec(Strict):
+    """Pose of the end-effector in the object frame: position and x-y-z Euler angles."""
+
+    xyz: Vec3
+    euler: Vec3 = (0.0, 0.0, 0.0)
+
+
 class JointSpec(Strict):
     """One arm joint and the link it moves."""
 
@@ -175,9 +182,7 @@ class AgentSpec(Strict):
     base: BaseSpec
     arm: ArmSpec
     body: BodySpec
-    grasp: Origin = Field(
-        description="pose of the end-effector in the object frame (xyz, x-y-z euler in rpy)"
-    )
+    grasp: GraspSpec
     q0: list[float]
     q_des: list[float]
     bounds: Bounds
@@ -218,12 +223,15 @@ class ControllerSpec(Strict):
     duration: float = Field(gt=0, description="closed-loop simulated time [s]")
     weights: Weights
     rk_substeps: int = Field(2, ge=1)
-    input_set: Literal["box", "norm"] = "box"
+    input_set: Literal["box", "torque"] = "box"
     solver: str = "ipopt"
     solver_options: dict[str, Any] = {}
     time_limit: float | None = Field(None, gt=0, description="wall-time limit per solve [s]")
     backoff: float = Field(
-        0.0, ge=0, lt=0.5, description="the OCP tightens every state bound by backoff * max(|bound|, 1)"
+        0.0,
+        ge=0,
+        lt=0.5,
+        description="the OCP tightens every state bound by backoff * |bound| (backoff for a zero bound)",
     )
     collision_decay: float | None = Field(
         None, gt=0, le=1, description="gamma of the barrier h(x_{k+1}) >= (1 - gamma) h(x_k); null: h >= 0"
@@ -360,7 +368,7 @@ def build_system(scenario: Scenario, base_dir: Path | None = None) -> System:
         scenario.gravity,
     )
     agents = [_agent(a, scenario.gravity, base_dir) for a in scenario.agents]
-    grasps = [Grasp(a.grasp.xyz, a.grasp.rpy) for a in scenario.agents]
+    grasps = [Grasp(a.grasp.xyz, a.grasp.euler) for a in scenario.agents]
     return System(obj, agents, grasps, tuple(scenario.task))
 
 

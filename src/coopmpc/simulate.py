@@ -32,15 +32,34 @@ from coopmpc.system import System
 class Plant:
     """The true system: ``step(x, u, t0, h)`` integrates over one sampling period."""
 
-    def __init__(self, system: System, rtol: float = 1e-10, atol: float = 1e-10, record: int = 10) -> None:
+    def __init__(
+        self,
+        system: System,
+        rtol: float = 1e-10,
+        atol: float = 1e-10,
+        record: int = 10,
+        max_evaluations: int = 200_000,
+    ) -> None:
         self.f = system.f
         self.rtol, self.atol, self.record = rtol, atol, record
+        self.max_evaluations = max_evaluations
 
     def step(self, x: np.ndarray, u: np.ndarray, t0: float, h: float) -> tuple[np.ndarray, np.ndarray]:
         """(t, x) at ``record`` points in (t0, t0 + h], the last at t0 + h."""
         f = self.f
+        calls = [0]
+
+        def rhs(_t: float, y: np.ndarray) -> np.ndarray:
+            calls[0] += 1
+            if calls[0] > self.max_evaluations:
+                raise RuntimeError(
+                    f"plant integration from t = {t0:.3f} s needed more than {self.max_evaluations} steps "
+                    "(is the system at a singular configuration?)"
+                )
+            return np.asarray(f(y, u)).ravel()
+
         sol = solve_ivp(
-            lambda _t, y: np.asarray(f(y, u)).ravel(),
+            rhs,
             (t0, t0 + h),
             x,
             method="DOP853",

@@ -97,7 +97,7 @@ class System:
     """The coupled model: symbols, expressions and numeric CasADi functions, built once.
 
     Attributes holding CasADi functions (all callable on numbers or symbols):
-    ``f(x, u)``, ``coupled(x) -> (M~, C~, g~, G)``, ``energy(x)``, ``ee_pose(q)``,
+    ``f(x, u)``, ``coupled(x) -> (M~, C~, g~, G, G_dot)``, ``energy(x)``, ``ee_pose(q)``,
     ``grasp_residual(x)``, ``bodies(x)``, ``manipulability(q)``, ``qdot(x)``,
     ``agent_terms[i](q_i, qdot_i)``.
     """
@@ -134,6 +134,26 @@ class System:
             self.q_slices.append(slice(start, start + n))
             start += n
         self._build()
+        self._check_task_closed()
+
+    def _check_task_closed(self, samples: int = 5) -> None:
+        """Reject agents that move along unselected task coordinates (their motion would be lost)."""
+        unselected = [k for k in range(6) if k not in [POSE_COORDS.index(c) for c in self.task]]
+        if not unselected:
+            return
+        rng = np.random.default_rng(0)
+        for agent in self.agents:
+            q = ca.SX.sym("q", agent.chain.nq)
+            fr = forward_kinematics(agent.chain, q)["ee"]
+            J6 = ca.Function("J6", [q], [geometric_jacobian(fr, fr.p, agent.chain.nq)])
+            for _ in range(samples):
+                rows = np.array(J6(rng.uniform(-np.pi, np.pi, agent.chain.nq)))[unselected]
+                if np.abs(rows).max() > 1e-9:
+                    names = [VELOCITY_COORDS[k] for k in unselected]
+                    raise ValueError(
+                        f"agent '{agent.name}' moves its end-effector along {names}, which the task "
+                        f"{list(self.task)} does not model: add those coordinates to the task"
+                    )
 
     # ------------------------------------------------------------------ layout
     @property

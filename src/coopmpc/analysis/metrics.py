@@ -11,7 +11,13 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from coopmpc.constraints import COLLISION_KINDS, collision_pairs, pair_name, state_constraints
+from coopmpc.constraints import (
+    COLLISION_KINDS,
+    collision_pairs,
+    input_constraints,
+    pair_name,
+    state_constraints,
+)
 from coopmpc.geometry import ellipsoid_signed_distance
 from coopmpc.result import Result
 from coopmpc.scenario import Scenario, parse_scenario
@@ -130,6 +136,14 @@ def compute_metrics(result: Result, scenario: Scenario | None = None) -> Metrics
     names_q = system.state_names[2 * system.m :]
     u_max = np.concatenate([a.bounds.u_max for a in scenario.agents])
     u = result.u
+    torque_violations = 0
+    _, _, torque_set = input_constraints(scenario, system)
+    if torque_set is not None and len(u):
+        record = int(result.meta.get("record_per_sample", 10))
+        x_at_samples = result.x[: len(u) * record : record]
+        tau = np.array(torque_set.function.map(len(u))(x_at_samples.T, u.T)).T
+        torque_violations = int(np.sum((tau < torque_set.lower - 1e-9) | (tau > torque_set.upper + 1e-9)))
+        u_max = np.full_like(u_max, np.inf)  # the box does not apply; the torques are bounded instead
     res = np.array(system.grasp_residual.map(K)(result.x.T)).T if K else np.zeros((0, 1))
     st = result.solve_time
     notes = []
@@ -145,7 +159,7 @@ def compute_metrics(result: Result, scenario: Scenario | None = None) -> Metrics
         min_clearance={k: float(v.min()) for k, v in clear.items()},
         min_det_JtJ={a.name: float(det[:, i].min()) for i, a in enumerate(scenario.agents)} if K else {},
         max_abs_u=float(np.abs(u).max()) if len(u) else 0.0,
-        u_bound_violations=int(np.sum(np.abs(u) > u_max + 1e-9)) if len(u) else 0,
+        u_bound_violations=(int(np.sum(np.abs(u) > u_max + 1e-9)) if len(u) else 0) + torque_violations,
         max_abs_qdot={n: float(np.abs(qdot[:, k]).max()) for k, n in enumerate(names_q)} if K else {},
         violations=violations,
         violation_points=violation_points,

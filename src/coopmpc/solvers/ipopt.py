@@ -30,7 +30,7 @@ DEFAULTS: dict[str, Any] = {
 
 @register("ipopt")
 class IpoptBackend:
-    """Interior-point solve to convergence with IPOPT (exact Hessian, MUMPS)."""
+    """Interior-point solve to convergence with IPOPT (L-BFGS Hessian by default, MUMPS)."""
 
     name = "ipopt"
 

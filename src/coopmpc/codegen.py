@@ -1,0 +1,291 @@
+"""Compile CasADi functions to C once and reuse the shared library across runs.
+
+Real-time NMPC tools (acados, ACADO, the CasADi ``jit`` option) do not evaluate model functions in
+CasADi's virtual machine: they generate C code, compile it and call native code.  This module does the
+same for any :class:`casadi.Function`, with an on-disk cache so a problem is compiled only once::
+
+    from coopmpc.codegen import compile_function
+
+    f_fast = compile_function(system.f)      # same name, inputs and outputs as system.f
+    xdot = f_fast(x0, u0)
+
+How it works
+------------
+1. The C source of ``fn`` is generated in memory with :class:`casadi.CodeGenerator`.
+2. The library name is the SHA-256 of that source plus the compiler command, the compiler flags and the
+   machine architecture.  The source embeds every number and every operation of the function, so the same
+   problem rebuilt from scratch (even in another process) gives the same name and reuses the library, while
+   any change of the problem (a different function, a changed constant) gives a new name and a new compile.
+   A cache hit therefore still generates the source in memory (milliseconds to a few tens of milliseconds)
+   but never runs the compiler.
+3. On a miss the source is compiled with the system C compiler into a temporary file in the cache folder
+   and moved into place with :func:`os.replace`, so a concurrent process never loads a half-written library.
+4. The library is loaded with :func:`casadi.external`.
+
+Cache folder: ``cache_dir`` if given, else ``$COOPMPC_CACHE`` if set, else ``~/.cache/coopmpc``.  Entries
+are never overwritten or modified once written (their content is fixed by their name), so the folder can be
+deleted at any time to reclaim space.
+
+Compiler: ``$CC`` if set (it may carry arguments, e.g. ``CC="ccache gcc"``), else ``cc``, else ``gcc``.  The
+flags ``-fPIC -shared`` (and ``-lm``) are always added; ``flags`` only chooses optimisation and extra
+options.  The default is ``-O3``; ``-march=native`` is deliberately not the default because the hash does
+not identify the CPU, so a cache folder shared between machines (e.g. a network home) could hand a library
+with unsupported instructions to an older CPU, and because it enables fused multiply-add, which changes
+results in the last bits (about 1e-13 relative to the virtual machine).  Large functions compile noticeably
+faster with ``-O1`` at about the same speed.
+
+If no compiler is found, or generating or compiling fails, a :class:`CompileWarning` is emitted and the
+original ``fn`` is returned, so the caller still runs (in CasADi's virtual machine, just slower).
+
+Derivatives
+-----------
+A function loaded with :func:`casadi.external` has derivatives only if the library contains them.  With
+``with_derivatives=True`` the first-order derivatives ``fn.forward(1)``, ``fn.reverse(1)`` and
+``fn.jacobian()`` are generated into the same library (under the names ``fwd1_<name>``, ``adj1_<name>``
+and ``jac_<name>`` that :func:`casadi.external` looks up), so ``.jacobian()``, ``.forward(1)``,
+``.reverse(1)`` and first-order AD through the function (e.g. inside an ``MX`` graph) work and run
+natively.  Second and higher derivatives (a Hessian, a solver's exact Hessian of the Lagrangian) are *not*
+available from the compiled function: callers that need them must build the derivative function they need
+from the symbolic original and compile it explicitly, e.g. ``compile_function(fn.jacobian())`` or a
+``casadi.Function`` of ``casadi.hessian(...)``.  Without ``with_derivatives`` the compiled function has no
+derivatives at all (``.jacobian()`` raises), which keeps compile time minimal for functions that are only
+evaluated.
+
+Status reporting
+----------------
+:func:`compile_function_info` returns a :class:`CompileResult` telling whether the call was a cache
+``"hit"``, a fresh ``"compiled"`` library or a ``"fallback"`` to the original function, with the library
+path, the hash and the compile time.  :func:`compile_function` is the same call returning only the function.
+There is no module-level state.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+import uuid
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import casadi as ca
+
+__all__ = [
+    "DEFAULT_FLAGS",
+    "CacheStatus",
+    "CompileResult",
+    "CompileWarning",
+    "compile_function",
+    "compile_function_info",
+    "default_cache_dir",
+    "find_compiler",
+]
+
+#: Default optimisation flags; ``-fPIC -shared`` are always added on top.
+DEFAULT_FLAGS: tuple[str, ...] = ("-O3",)
+
+_REQUIRED_FLAGS: tuple[str, ...] = ("-fPIC", "-shared")
+_LIBS: tuple[str, ...] = ("-lm",)
+_FALLBACK_COMPILERS: tuple[str, ...] = ("cc", "gcc")
+_LIB_SUFFIX = ".dll" if sys.platform == "win32" else ".so"
+
+CacheStatus = Literal["hit", "compiled", "fallback"]
+
+
+class CompileWarning(UserWarning):
+    """A function could not be compiled; the original (virtual-machine) function is used instead."""
+
+
+@dataclass(frozen=True)
+class CompileResult:
+    """Outcome of :func:`compile_function_info`.
+
+    Attributes:
+        function: The compiled function (a CasADi ``External``), or the original function on fallback.
+        status: ``"hit"`` (library found in the cache, no compiler run), ``"compiled"`` (library built by
+            this call) or ``"fallback"`` (compilation impossible or failed; ``function`` is the original).
+        library: Path of the shared library, ``None`` on fallback.
+        digest: SHA-256 hex digest naming the library, ``None`` if it could not be computed.
+        compile_seconds: Wall time spent running the compiler (0.0 on a hit or fallback).
+    """
+
+    function: ca.Function
+    status: CacheStatus
+    library: Path | None
+    digest: str | None
+    compile_seconds: float = 0.0
+
+
+def default_cache_dir() -> Path:
+    """Return the cache folder used when none is given: ``$COOPMPC_CACHE``, else ``~/.cache/coopmpc``."""
+    env = os.environ.get("COOPMPC_CACHE")
+    if env:
+        return Path(env).expanduser()
+    return Path.home() / ".cache" / "coopmpc"
+
+
+def find_compiler() -> str | None:
+    """Return the C compiler command to use, or ``None`` if none is found.
+
+    ``$CC`` is used if set and non-empty (its first word resolved on ``PATH``; further words, as in
+    ``CC="ccache gcc"``, are kept).  An explicitly set ``$CC`` that cannot be found gives ``None`` rather
+    than silently using another compiler.  Otherwise ``cc`` then ``gcc`` are looked up on ``PATH``.
+    """
+    cc_env = os.environ.get("CC", "").strip()
+    if cc_env:
+        words = shlex.split(cc_env)
+        exe = shutil.which(words[0])
+        return shlex.join([exe, *words[1:]]) if exe else None
+    for name in _FALLBACK_COMPILERS:
+        exe = shutil.which(name)
+        if exe:
+            return exe
+    return None
+
+
+def _compiler_description() -> str:
+    cc_env = os.environ.get("CC", "").strip()
+    return f"$CC={cc_env!r}" if cc_env else " or ".join(repr(c) for c in _FALLBACK_COMPILERS)
+
+
+def _warn(message: str) -> None:
+    # stacklevel 4 points at the user's line: _warn -> _compile -> compile_function[_info] -> caller.
+    warnings.warn(
+        f"{message}; falling back to CasADi's virtual machine (slower).", CompileWarning, stacklevel=4
+    )
+
+
+def _generate_source(fn: ca.Function, with_derivatives: bool) -> str:
+    # The generator name sets the C symbol prefix of internal helpers; keep it fixed so the source (hence
+    # the hash) depends only on the function.
+    cg = ca.CodeGenerator(f"coopmpc_{fn.name()}", {"with_header": False})
+    cg.add(fn)
+    if with_derivatives:
+        for deriv in (fn.forward(1), fn.reverse(1), fn.jacobian()):
+            cg.add(deriv)
+    return cg.dump()
+
+
+def _digest(source: str, command: Sequence[str]) -> str:
+    h = hashlib.sha256()
+    for part in (source, "\0".join(command), platform.machine(), sys.platform):
+        h.update(part.encode())
+        h.update(b"\0\0")
+    return h.hexdigest()
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _compile(
+    fn: ca.Function, cache_dir: Path | str | None, flags: Sequence[str], with_derivatives: bool
+) -> CompileResult:
+    name = fn.name()
+    compiler = find_compiler()
+    if compiler is None:
+        _warn(
+            f"cannot compile CasADi function {name!r}: no C compiler found (looked for "
+            f"{_compiler_description()}); install gcc (e.g. `apt-get install gcc`) or set CC to a C compiler"
+        )
+        return CompileResult(fn, "fallback", None, None)
+
+    try:
+        source = _generate_source(fn, with_derivatives)
+    except RuntimeError as exc:
+        _warn(f"cannot generate C code for CasADi function {name!r}: {exc}")
+        return CompileResult(fn, "fallback", None, None)
+
+    command = [*shlex.split(compiler), *flags, *_REQUIRED_FLAGS]
+    digest = _digest(source, command)
+    folder = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
+    library = folder / f"{name}-{digest}{_LIB_SUFFIX}"
+
+    if library.exists():
+        try:
+            return CompileResult(ca.external(name, str(library)), "hit", library, digest)
+        except RuntimeError:
+            pass  # unreadable or foreign file: rebuild it below (os.replace swaps it atomically)
+
+    c_file = library.with_suffix(".c")
+    tmp_lib = folder / f".{library.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        _write_atomic(c_file, source)  # kept next to the library for inspection and debugging
+        start = time.perf_counter()
+        proc = subprocess.run(
+            [*command, str(c_file), "-o", str(tmp_lib), *_LIBS], capture_output=True, text=True, check=False
+        )
+        seconds = time.perf_counter() - start
+        if proc.returncode != 0:
+            tail = (proc.stderr or proc.stdout).strip()[-2000:]
+            _warn(
+                f"compiling CasADi function {name!r} with {shlex.join(command)} failed (exit code "
+                f"{proc.returncode}):\n{tail}\nCheck the flags, or install gcc or set CC to a C compiler"
+            )
+            return CompileResult(fn, "fallback", None, digest)
+        os.replace(tmp_lib, library)
+    except OSError as exc:
+        _warn(
+            f"cannot compile CasADi function {name!r} with {compiler!r} into {folder}: {exc}; install gcc, "
+            "set CC to a working C compiler, or choose a writable cache_dir / $COOPMPC_CACHE"
+        )
+        return CompileResult(fn, "fallback", None, digest)
+    finally:
+        tmp_lib.unlink(missing_ok=True)
+
+    try:
+        compiled = ca.external(name, str(library))
+    except RuntimeError as exc:
+        _warn(f"cannot load compiled library {library} for CasADi function {name!r}: {exc}")
+        return CompileResult(fn, "fallback", None, digest)
+    return CompileResult(compiled, "compiled", library, digest, seconds)
+
+
+def compile_function_info(
+    fn: ca.Function,
+    cache_dir: Path | str | None = None,
+    flags: Sequence[str] = DEFAULT_FLAGS,
+    with_derivatives: bool = False,
+) -> CompileResult:
+    """Compile ``fn`` to a shared library (or reuse the cached one) and load it.
+
+    Args:
+        fn: Any code-generatable CasADi function (SX or MX).
+        cache_dir: Folder of the library cache; default :func:`default_cache_dir`.  Created if missing.
+        flags: Compiler flags besides the always-added ``-fPIC -shared``; default ``("-O3",)``.
+        with_derivatives: Also compile first-order forward, reverse and Jacobian functions so the result
+            supports first-order AD (see the module docstring; higher orders are never available).
+
+    Returns:
+        A :class:`CompileResult`; ``result.function`` has the same name, inputs and outputs as ``fn``.
+        On ``"fallback"`` a :class:`CompileWarning` has been emitted and ``result.function is fn``.
+    """
+    return _compile(fn, cache_dir, flags, with_derivatives)
+
+
+def compile_function(
+    fn: ca.Function,
+    cache_dir: Path | str | None = None,
+    flags: Sequence[str] = DEFAULT_FLAGS,
+    with_derivatives: bool = False,
+) -> ca.Function:
+    """Return ``fn`` compiled to native code (cached); see :func:`compile_function_info` for arguments.
+
+    The result has the same name, inputs and outputs as ``fn``.  If compiling is impossible a
+    :class:`CompileWarning` is emitted and ``fn`` itself is returned.
+    """
+    return _compile(fn, cache_dir, flags, with_derivatives).function

@@ -1,0 +1,204 @@
+"""Compiling CasADi functions to cached shared libraries (coopmpc.codegen).
+
+1. A compiled function keeps the name, inputs and outputs of the original and gives the same numbers
+   (to 1e-12), for a function and for its Jacobian; with_derivatives=True makes first-order AD of the
+   compiled function native and exact, without it the compiled function has no derivatives.
+2. The cache: the same function rebuilt from scratch is a "hit" without running the compiler (also in a
+   new process); a changed constant, other flags or with_derivatives give a new hash and a compile.
+3. A missing compiler or a failing compile gives a CompileWarning and the original function, which
+   still evaluates; find_compiler honours CC.
+All tests use tmp_path as the cache folder.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from coopmpc import codegen
+from coopmpc.codegen import CompileWarning, compile_function, compile_function_info, find_compiler
+
+needs_compiler = pytest.mark.skipif(find_compiler() is None, reason="no C compiler available")
+
+X0 = np.array([0.3, -1.2, 2.0])
+P0 = np.array([0.7, -0.4])
+
+
+def make_function(c: float = 2.0, name: str = "g") -> ca.Function:
+    """A small SX function with trigonometry, a matrix product and two outputs, built from scratch."""
+    x = ca.SX.sym("x", 3)
+    p = ca.SX.sym("p", 2)
+    a = ca.DM([[1.0, c, 0.0], [0.0, 1.0, -0.5], [3.0, 0.0, 1.0]])
+    y = ca.mtimes(a, ca.sin(x) * ca.cos(p[0])) + ca.vertcat(x[1] * x[2], p[1] ** 2, ca.exp(-x[0]))
+    z = ca.mtimes([x.T, a, x]) * p[1] + ca.atan2(x[0], p[0])
+    return ca.Function(name, [x, p], [y, z], ["x", "p"], ["y", "z"])
+
+
+def assert_same(f: ca.Function, g: ca.Function, *args) -> None:
+    out_f, out_g = f(*args), g(*args)
+    if not isinstance(out_f, tuple):
+        out_f, out_g = (out_f,), (out_g,)
+    for a, b in zip(out_f, out_g, strict=True):
+        np.testing.assert_allclose(np.array(b), np.array(a), rtol=1e-12, atol=1e-12)
+
+
+def no_compiler_run(*args, **kwargs):
+    raise AssertionError(f"the compiler must not run on a cache hit: {args}")
+
+
+@needs_compiler
+def test_compiled_matches_original(tmp_path: Path) -> None:
+    f = make_function()
+    res = compile_function_info(f, cache_dir=tmp_path)
+    assert res.status == "compiled" and res.function.is_a("External")
+    assert res.library is not None and res.library.is_file() and res.library.parent == tmp_path
+    assert res.digest is not None and res.digest in res.library.name and res.compile_seconds > 0
+    g = res.function
+    assert g.name() == f.name()
+    assert g.name_in() == f.name_in() and g.name_out() == f.name_out()
+    for i in range(f.n_in()):
+        assert g.sparsity_in(i) == f.sparsity_in(i)
+    for i in range(f.n_out()):
+        assert g.sparsity_out(i) == f.sparsity_out(i)
+    assert_same(f, g, X0, P0)
+    assert_same(f, g, -2 * X0, 3 * P0)
+    # Named-argument calls work like on the original.
+    np.testing.assert_allclose(g(x=X0, p=P0)["z"], f(x=X0, p=P0)["z"], rtol=1e-12, atol=1e-12)
+    # No leftover temporary files.
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+    # The Jacobian of f (a sparse output), compiled as a function of its own.
+    x, p = ca.SX.sym("x", 3), ca.SX.sym("p", 2)
+    y, z = f(x, p)
+    jac = ca.Function("jac_g", [x, p], [ca.jacobian(ca.vertcat(y, z), ca.vertcat(x, p))])
+    jac_c = compile_function(jac, cache_dir=tmp_path)
+    assert jac_c.is_a("External") and jac_c.sparsity_out(0) == jac.sparsity_out(0)
+    assert_same(jac, jac_c, X0, P0)
+
+
+@needs_compiler
+def test_with_derivatives(tmp_path: Path) -> None:
+    f = make_function()
+    plain = compile_function(f, cache_dir=tmp_path)
+    with pytest.raises(RuntimeError, match="Derivatives cannot be calculated"):
+        plain.jacobian()
+
+    res = compile_function_info(f, cache_dir=tmp_path, with_derivatives=True)
+    assert res.status == "compiled"  # the derivatives change the source, hence the hash
+    g = res.function
+    jac_g = g.jacobian()
+    assert jac_g.is_a("External")  # the compiled jac_g from the library, not a VM construction
+    assert_same(f.jacobian(), jac_g, X0, P0, 0, 0)
+    seeds = (np.array([1.0, -2.0, 0.5]), np.array([0.3, 1.0]))
+    assert_same(f.forward(1), g.forward(1), X0, P0, 0, 0, *seeds)
+    assert_same(f.reverse(1), g.reverse(1), X0, P0, 0, 0, np.array([0.2, -1.0, 4.0]), 1.5)
+    # First-order AD through the compiled function inside an MX graph.
+    xm = ca.MX.sym("x", 3)
+    grad = ca.Function("grad", [xm], [ca.gradient(g(xm, P0)[1], xm)])
+    grad_ref = ca.Function("grad", [xm], [ca.gradient(f(xm, P0)[1], xm)])
+    assert_same(grad_ref, grad, X0)
+
+
+@needs_compiler
+def test_cache_hit_and_invalidation(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    first = compile_function_info(make_function(), cache_dir=tmp_path)
+    assert first.status == "compiled"
+
+    # The same problem rebuilt from scratch: same hash, loaded without running the compiler.
+    monkeypatch.setattr(codegen.subprocess, "run", no_compiler_run)
+    again = compile_function_info(make_function(), cache_dir=tmp_path)
+    assert again.status == "hit" and again.compile_seconds == 0.0
+    assert again.digest == first.digest and again.library == first.library
+    assert_same(make_function(), again.function, X0, P0)
+    monkeypatch.undo()
+
+    # A changed constant is a different problem: new hash, new compile, new numbers.
+    changed = compile_function_info(make_function(c=2.5), cache_dir=tmp_path)
+    assert changed.status == "compiled" and changed.digest != first.digest
+    assert_same(make_function(c=2.5), changed.function, X0, P0)
+    assert not np.allclose(np.array(changed.function(X0, P0)[0]), np.array(first.function(X0, P0)[0]))
+    # So are other compiler flags (the hash covers compiler and flags, checked without compiling).
+    monkeypatch.setattr(codegen.subprocess, "run", lambda *a, **k: subprocess.CompletedProcess(a, 1, "", "x"))
+    with pytest.warns(CompileWarning):
+        other = compile_function_info(make_function(), cache_dir=tmp_path, flags=("-O1",))
+    assert other.status == "fallback" and other.digest not in (None, first.digest)
+    monkeypatch.undo()
+    # Both libraries stay side by side; the first is still a hit.
+    assert compile_function_info(make_function(), cache_dir=tmp_path).status == "hit"
+    assert len(list(tmp_path.glob("g-*.so"))) == 2
+
+
+@needs_compiler
+def test_cache_hit_in_new_process(tmp_path: Path) -> None:
+    assert compile_function_info(make_function(), cache_dir=tmp_path).status == "compiled"
+    script = (
+        "import sys; sys.path.insert(0, sys.argv[2])\n"
+        "from test_codegen import make_function\n"
+        "from coopmpc.codegen import compile_function_info\n"
+        "print(compile_function_info(make_function(), cache_dir=sys.argv[1]).status)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "COOPMPC_CACHE"}
+    out = subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path), str(Path(__file__).parent)],
+        capture_output=True, text=True, check=True, env=env, timeout=60,
+    )  # fmt: skip
+    assert out.stdout.strip() == "hit"
+
+
+def test_missing_compiler_falls_back(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    empty = tmp_path / "empty-bin"
+    empty.mkdir()
+    monkeypatch.setenv("PATH", str(empty))
+    monkeypatch.delenv("CC", raising=False)
+    assert find_compiler() is None
+    f = make_function()
+    with pytest.warns(CompileWarning, match=r"no C compiler found.*'cc' or 'gcc'.*install gcc.*set CC"):
+        res = compile_function_info(f, cache_dir=tmp_path / "cache")
+    assert res.status == "fallback" and res.function is f and res.library is None
+    assert_same(make_function(), res.function, X0, P0)
+
+    # An explicit CC that does not exist is named in the warning (and not silently replaced).
+    monkeypatch.setenv("CC", "no-such-cc-4711")
+    assert find_compiler() is None
+    with pytest.warns(CompileWarning, match="no-such-cc-4711"):
+        g = compile_function(f, cache_dir=tmp_path / "cache")
+    assert g is f
+    assert not (tmp_path / "cache").exists()
+
+
+@needs_compiler
+def test_failed_compile_falls_back(tmp_path: Path) -> None:
+    f = make_function()
+    with pytest.warns(CompileWarning, match="failed"):
+        res = compile_function_info(f, cache_dir=tmp_path, flags=("-fno-such-flag-4711",))
+    assert res.status == "fallback" and res.function is f
+    assert_same(make_function(), res.function, X0, P0)
+    assert not list(tmp_path.glob("*.so")) and not list(tmp_path.glob("*.tmp"))
+
+
+def test_find_compiler_honours_cc(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    fake = tmp_path / "mycc"
+    fake.write_text("#!/bin/sh\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{tmp_path}{os.pathsep}{os.environ.get('PATH', '')}")
+    monkeypatch.setenv("CC", "mycc -m64")
+    assert find_compiler() == f"{fake} -m64"
+    monkeypatch.setenv("COOPMPC_CACHE", str(tmp_path / "c"))
+    assert codegen.default_cache_dir() == tmp_path / "c"
+    monkeypatch.delenv("COOPMPC_CACHE")
+    assert codegen.default_cache_dir() == Path.home() / ".cache" / "coopmpc"
+
+
+def test_no_warning_when_compiled(tmp_path: Path) -> None:
+    if find_compiler() is None:
+        pytest.skip("no C compiler available")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        compile_function(make_function(name="quiet"), cache_dir=tmp_path)
