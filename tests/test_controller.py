@@ -52,14 +52,21 @@ def test_failed_solve_applies_the_shifted_previous_plan(ocp):
     assert fourth.success and not fourth.fallback
 
 
-def test_fallback_holds_the_last_input_once_the_plan_is_exhausted(ocp):
+def test_fallback_switches_to_the_terminal_controller_once_the_plan_is_exhausted(ocp):
     backend = ScriptedBackend(ocp, fail_on=set(range(2, 10)))
     ctrl = Controller(ocp, backend)
     x = ocp.scenario.x0()
     ctrl.step(x)
     _, U = ocp.layout.unpack(ctrl.plan)
     infos = [ctrl.step(x) for _ in range(6)]
-    np.testing.assert_allclose(infos[-1].u, U[-1])
+    np.testing.assert_allclose(infos[ocp.N - 2].u, U[-1])
+    np.testing.assert_allclose(infos[-1].u, ocp.terminal_input(x))
+    lo, hi = ocp.lbw[ocp.layout.u_index(0)], ocp.ubw[ocp.layout.u_index(0)]
+    assert np.all(infos[-1].u >= lo) and np.all(infos[-1].u <= hi)
+
+
+def test_terminal_controller_is_the_holding_wrench_at_the_goal(ocp):
+    np.testing.assert_allclose(ocp.terminal_input(ocp.x_des), np.clip(ocp.u_hold, -10, 10), atol=1e-12)
 
 
 def test_non_finite_solution_is_never_applied(ocp):

@@ -88,6 +88,7 @@ def test_riccati_weight_solves_the_riccati_equation_and_stabilises(scenario, ocp
     Ad, Bd = E[:n, :n], E[:n, n:]
     Qz, R = h * T.T @ ocp.Q @ T, h * ocp.R
     K = np.linalg.solve(R + Bd.T @ Pz @ Bd, Bd.T @ Pz @ Ad)
+    np.testing.assert_allclose(ocp.K[:, : 2 * m], K, atol=1e-9 * np.abs(K).max())
     residual = Ad.T @ Pz @ Ad - Pz - Ad.T @ Pz @ Bd @ K + Qz
     assert np.abs(residual).max() < 1e-8 * np.abs(Pz).max()
     assert np.abs(np.linalg.eigvals(Ad - Bd @ K)).max() < 1
@@ -145,3 +146,20 @@ def test_shifted_guess_keeps_the_tail_of_the_plan(ocp, scenario):
     X2, U2 = ocp.layout.unpack(ocp.shifted_guess(w, x0))
     np.testing.assert_allclose(U2[:-1], U[1:])
     np.testing.assert_allclose(X2[0], x0)
+
+
+def test_mx_transcription_matches_the_sx_one(ocp, scenario):
+    """The MX transcription (function calls, for structure-exploiting back-ends) is the same NLP."""
+    nlp, lbg, ubg, eq, ng_stage = ocp.transcribe(ca.MX)
+    x0 = moving_state(scenario)
+    w = ocp.initial_guess(x0) + 0.01
+    p = ocp.parameters(x0)
+    sx = ca.Function("sx", [ocp.nlp["x"], ocp.nlp["p"]], [ocp.nlp["g"], ocp.nlp["f"]])
+    mx = ca.Function("mx", [nlp["x"], nlp["p"]], [nlp["g"], nlp["f"]])
+    for a, b in zip(sx(w, p), mx(w, p), strict=True):
+        np.testing.assert_allclose(np.array(a), np.array(b), rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(lbg, ocp.lbg)
+    np.testing.assert_array_equal(ubg, ocp.ubg)
+    assert eq == ocp.equality and ng_stage == ocp.ng_stage
+    nx = scenario.system.nx
+    assert len(ocp.lbg) == ocp.N * nx + sum(ng_stage)  # stage-wise: gaps plus per-stage constraints

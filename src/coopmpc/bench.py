@@ -35,8 +35,9 @@ COLUMNS = (
 )
 
 
-def run_benchmark(scenarios: list[str], solvers: list[str], duration: float | None = None,
-                  out_dir: Path | None = None) -> list[dict]:
+def run_benchmark(
+    scenarios: list[str], solvers: list[str], duration: float | None = None, out_dir: Path | None = None
+) -> list[dict]:
     """Run every (scenario, solver) pair; returns one row of measurements per pair."""
     rows = []
     for name in scenarios:
@@ -47,21 +48,23 @@ def run_benchmark(scenarios: list[str], solvers: list[str], duration: float | No
             m = compute_metrics(result, sc)
             sim_time = len(result.t_sample) * sc.controller.h
             loop_wall = result.meta["wall_time"] - result.meta["build_time"]
-            rows.append({
-                "scenario": name,
-                "solver": solver,
-                "median ms": 1e3 * m.solve_time_median,
-                "p95 ms": 1e3 * m.solve_time_p95,
-                "max ms": 1e3 * m.solve_time_max,
-                "loop wall s": loop_wall,
-                "real-time x": sim_time / loop_wall,
-                "iters": float(np.mean(result.iterations)),
-                "fallbacks": m.fallbacks,
-                "final err m": m.final_position_error,
-                "min clear m": min(m.min_clearance.values()) if m.min_clearance else float("nan"),
-                "ok": "yes" if m.ok else "NO",
-                "build s": result.meta["build_time"],
-            })
+            rows.append(
+                {
+                    "scenario": name,
+                    "solver": solver,
+                    "median ms": 1e3 * m.solve_time_median,
+                    "p95 ms": 1e3 * m.solve_time_p95,
+                    "max ms": 1e3 * m.solve_time_max,
+                    "loop wall s": loop_wall,
+                    "real-time x": sim_time / loop_wall,
+                    "iters": float(np.mean(result.iterations)),
+                    "fallbacks": m.fallbacks,
+                    "final err m": m.final_position_error,
+                    "min clear m": min(m.min_clearance.values()) if m.min_clearance else float("nan"),
+                    "ok": "yes" if m.ok else "NO",
+                    "build s": result.meta["build_time"],
+                }
+            )
     for row in rows:
         ref = [r for r in rows if r["scenario"] == row["scenario"] and r["solver"] == "ipopt"]
         row["speed-up"] = f"{ref[0]['median ms'] / row['median ms']:.1f}x" if ref else "-"

@@ -4,8 +4,10 @@ At each sampling time t_i: take x(t_i), solve the OCP warm-started from the shif
 previous solution, and apply the first input over [t_i, t_i + h). If the solver
 fails, exceeds its time limit, or returns a non-finite input, apply the previous
 plan shifted by one interval, the admissible input u-bar of the paper's feasibility
-proof (Appendix C), and record a fallback. The controller never raises on a failed
-solve and never returns a non-finite input.
+proof (Appendix C): the rest of the last plan, then the terminal controller u_f
+(the LQR of the Riccati terminal weight, clipped to U). Each is recorded as a
+fallback. The controller never raises on a failed solve and never returns a
+non-finite input.
 """
 
 from __future__ import annotations
@@ -41,13 +43,12 @@ class Controller:
         self.lam: np.ndarray | None = None
         self.plan_age = 0  # samples since the plan was computed (its input index now)
 
-    def _fallback_input(self) -> np.ndarray:
-        """u-bar: the last plan's input for the current interval (its last input once exhausted)."""
-        if self.plan is None:
-            lo, hi = self.ocp.lbw[self.ocp.layout.u_index(0)], self.ocp.ubw[self.ocp.layout.u_index(0)]
-            return np.clip(self.ocp.u_hold, lo, hi)
+    def _fallback_input(self, x: np.ndarray) -> np.ndarray:
+        """u-bar: the last plan's input for the current interval, then the terminal controller u_f."""
+        if self.plan is None or self.plan_age >= self.ocp.N:
+            return self.ocp.terminal_input(x)
         _, U = self.ocp.layout.unpack(self.plan)
-        return U[min(self.plan_age, len(U) - 1)]
+        return U[self.plan_age]
 
     def step(self, x: np.ndarray) -> StepInfo:
         """Compute the input to apply over the next sampling period from the measured state."""
@@ -66,5 +67,5 @@ class Controller:
         if sol.success and np.all(np.isfinite(u)):
             self.plan, self.lam, self.plan_age = sol.w, sol.lam_g, 0
             return StepInfo(u, sol.status, True, False, sol.solve_time, sol.iterations, sol.objective)
-        u = self._fallback_input()
+        u = self._fallback_input(x)
         return StepInfo(u, sol.status, False, True, sol.solve_time, sol.iterations, sol.objective)

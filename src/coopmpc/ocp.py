@@ -40,14 +40,16 @@ from coopmpc.scenario import Scenario
 from coopmpc.system import System
 
 
-def rk4_step(f: ca.Function, h: float, substeps: int) -> ca.Function:
+def rk4_step(f: ca.Function, h: float, substeps: int, sym: type = ca.SX) -> ca.Function:
     """F(x, u) -> (x_next, x_sub): the state after h under constant u by ``substeps`` RK4 steps.
 
     ``x_sub`` (nx x substeps-1) holds the states at the interior substep ends, where
-    the OCP checks the path constraints between the shooting nodes as well.
+    the OCP checks the path constraints between the shooting nodes as well. With
+    ``sym=ca.MX`` f stays a function call, so derivatives of F are chained through
+    the derivatives of f instead of being expanded (much smaller generated code).
     """
-    x = ca.SX.sym("x", f.size1_in(0))
-    u = ca.SX.sym("u", f.size1_in(1))
+    x = sym.sym("x", f.size1_in(0))
+    u = sym.sym("u", f.size1_in(1))
     dt = h / substeps
     xk = x
     interior = []
@@ -59,7 +61,7 @@ def rk4_step(f: ca.Function, h: float, substeps: int) -> ca.Function:
         xk = xk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         if j < substeps - 1:
             interior.append(xk)
-    x_sub = ca.horzcat(*interior) if interior else ca.SX.zeros(x.shape[0], 0)
+    x_sub = ca.horzcat(*interior) if interior else sym.zeros(x.shape[0], 0)
     return ca.Function("F", [x, u], [xk, x_sub], ["x", "u"], ["x_next", "x_sub"])
 
 
@@ -91,7 +93,7 @@ def minimal_coordinates(system: System, x_des: np.ndarray) -> np.ndarray:
 
 def riccati_terminal_weight(
     system: System, x_des: np.ndarray, u_des: np.ndarray, Q: np.ndarray, R: np.ndarray, h: float
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """P from the discrete algebraic Riccati equation at the goal (Theorem 1's terminal cost).
 
     The redundant state x = [x_O, v_O, q] is not stabilisable as it stands (its
@@ -100,7 +102,8 @@ def riccati_terminal_weight(
     discretisation of the linearisation at (x_des, u_des), with stage cost
     h (z^T T^T Q T z + u^T R u), the same as the OCP's. Returns P = L^T P_z L,
     where L picks z out of the error e, so that V(e) = e^T P e is the LQR
-    cost-to-go of the OCP's own cost near the goal.
+    cost-to-go of the OCP's own cost near the goal, and the LQR gain K (nu x nx):
+    u_f = u_des - K e is the terminal controller of Theorem 1.
     """
     m = system.m
     jac = ca.Function(
@@ -117,9 +120,10 @@ def riccati_terminal_weight(
     E = scipy.linalg.expm(big * h)
     Ad, Bd = E[:nz, :nz], E[:nz, nz:]
     Pz = scipy.linalg.solve_discrete_are(Ad, Bd, h * T.T @ Q @ T, h * R)
+    Kz = np.linalg.solve(h * R + Bd.T @ Pz @ Bd, Bd.T @ Pz @ Ad)
     L = np.zeros((2 * m, system.nx))
     L[:, : 2 * m] = np.eye(2 * m)
-    return L.T @ Pz @ L
+    return L.T @ Pz @ L, Kz @ L
 
 
 @dataclass
@@ -182,6 +186,7 @@ class OptimalControlProblem:
         self.u_hold = system.holding_wrench(self.x_des)
         w = ctrl.weights
         self.u_ref = self.u_hold if w.input_cost == "offset" else np.zeros(nu)
+        self.K: np.ndarray | None = None  # LQR gain of the terminal controller (P: riccati)
         self.Q, self.R = _diag(w.Q, nx), _diag(w.R, nu)
         if w.P == "riccati":
             if w.input_cost != "offset":
@@ -189,7 +194,7 @@ class OptimalControlProblem:
                     "controller.weights.P: 'riccati' needs input_cost 'offset' (the goal is an equilibrium "
                     "of the cost only then); give P as 'Q', a number or a list instead"
                 )
-            self.P = riccati_terminal_weight(system, self.x_des, self.u_hold, self.Q, self.R, self.h)
+            self.P, self.K = riccati_terminal_weight(system, self.x_des, self.u_hold, self.Q, self.R, self.h)
         elif w.P == "Q":
             self.P = self.Q.copy()
         else:
@@ -221,6 +226,11 @@ class OptimalControlProblem:
         ``(nlp, lbg, ubg, equality, ng_stage)`` with ``ng_stage[k] = len(c_k)``.
         """
         nx, nu, N = self.system.nx, self.system.nu, self.N
+        F = (
+            self.F
+            if sym is ca.SX
+            else rk4_step(self.system.f, self.h, self.scenario.controller.rk_substeps, sym)
+        )
         W = sym.sym("w", self.layout.nw)
         p = sym.sym("p", 2 * nx + nu)
         x0, xd, ur = p[:nx], p[nx : 2 * nx], p[2 * nx :]
@@ -235,7 +245,7 @@ class OptimalControlProblem:
         for k in range(N + 1):
             start = len(rows)
             if k < N:
-                x_next, x_sub = self.F(Xs[k], Us[k])
+                x_next, x_sub = F(Xs[k], Us[k])
                 rows.append((Xs[k + 1] - x_next, np.zeros(nx), np.zeros(nx), True))
                 gap_rows = 1
             else:
@@ -295,6 +305,12 @@ class OptimalControlProblem:
         ubg = np.concatenate([r[2] for r in rows])
         eq = [r[3] for r in rows for _ in range(r[0].shape[0])]
         return {"x": W, "p": p, "f": J, "g": g}, lbg, ubg, eq, ng_stage
+
+    def terminal_input(self, x: np.ndarray) -> np.ndarray:
+        """u_f: the LQR terminal controller u_des - K e (the holding wrench without a Riccati P), in U."""
+        u = self.u_hold.copy() if self.K is None else self.u_hold - self.K @ (x - self.x_des)
+        lo, hi = self.lbw[self.layout.u_index(0)], self.ubw[self.layout.u_index(0)]
+        return np.clip(u, lo, hi)
 
     def parameters(self, x0: np.ndarray) -> np.ndarray:
         """p for a measured state."""
