@@ -1,7 +1,13 @@
 """Fixtures shared by the test modules."""
 
+import os
+
 import numpy as np
 import pytest
+
+# The suite runs the solvers on CasADi's virtual machine: compiling every test problem's
+# functions to C would dominate its time. tests/test_solvers.py compiles on purpose.
+os.environ.setdefault("COOPMPC_COMPILE", "0")
 
 
 @pytest.fixture

@@ -8,6 +8,7 @@ a :class:`Solution` and never raises on a failed solve (``success`` is False and
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -44,6 +45,11 @@ class Backend(Protocol):
 BACKENDS: dict[str, Callable[..., Backend]] = {}
 
 
+def compile_by_default() -> bool:
+    """Whether back-ends compile their functions to C unless told: ``COOPMPC_COMPILE=0`` turns it off."""
+    return os.environ.get("COOPMPC_COMPILE", "1").lower() not in ("0", "false", "no", "off")
+
+
 def register(name: str) -> Callable:
     """Class decorator adding a back-end to :data:`BACKENDS`."""
 
@@ -66,4 +72,5 @@ def make_backend(
     return BACKENDS[name](ocp, options or {}, time_limit)
 
 
-from coopmpc.solvers import ipopt as _ipopt  # noqa: E402,F401  (registers itself)
+from coopmpc.solvers import nlp as _nlp  # noqa: E402,F401  (registers ipopt and fatrop)
+from coopmpc.solvers import sqp as _sqp  # noqa: E402,F401  (registers sqp and rti)

@@ -1,0 +1,135 @@
+"""Back-ends built on CasADi's ``nlpsol`` (``ipopt``, ``fatrop``), sharing one mechanism.
+
+The NLP is the stage-wise MX transcription of the OCP (the RK4 step and the
+constraints stay function calls). With ``compile: true`` (the default) the oracle
+functions the solver evaluates at every iteration (constraint Jacobian, cost
+gradient and, for exact-Hessian solvers, the Hessian of the Lagrangian) are
+generated to C once, compiled (``coopmpc.codegen``, cached on disk by a hash of the
+problem) and put in ``nlpsol``'s function cache in place of its own; without a
+compiler CasADi's virtual machine evaluates them, with a warning.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from coopmpc.codegen import compile_function
+from coopmpc.ocp import OptimalControlProblem
+from coopmpc.solvers import Solution, compile_by_default, register
+
+IPOPT_DEFAULTS: dict[str, Any] = {
+    "ipopt.print_level": 0,
+    "ipopt.sb": "yes",
+    "print_time": False,
+    "ipopt.tol": 1e-8,
+    "ipopt.max_iter": 200,
+    "ipopt.mu_strategy": "adaptive",
+    # The exact Hessian of the Lagrangian through the RK4 steps is large (about 1e6
+    # operations per stage); L-BFGS converges to the same tolerance several times faster.
+    "ipopt.hessian_approximation": "limited-memory",
+    "ipopt.warm_start_init_point": "yes",
+    "ipopt.bound_relax_factor": 0.0,  # the input bounds hold exactly, not to 1e-8
+    "ipopt.warm_start_bound_push": 1e-8,
+    "ipopt.warm_start_mult_bound_push": 1e-8,
+}
+
+FATROP_DEFAULTS: dict[str, Any] = {
+    "print_time": False,
+    "structure_detection": "auto",
+    "fatrop": {"print_level": 0, "tol": 1e-8, "max_iter": 200},
+}
+
+
+class NlpsolBackend:
+    """An ``nlpsol`` plugin on the OCP; subclasses set ``plugin``, ``defaults`` and the oracles."""
+
+    name = "nlpsol"
+    plugin = ""
+    defaults: dict[str, Any] = {}
+    oracles: tuple[str, ...] = ("nlp_jac_g", "nlp_grad_f")
+
+    def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
+        self.ocp = ocp
+        options = dict(options)
+        compile_code = bool(options.pop("compile", compile_by_default()))
+        self.options = {**self.defaults, **self.plugin_options(ocp), **options}
+        if time_limit is not None:
+            self.options.update(self.time_limit_option(time_limit))
+        nlp, self.lbg, self.ubg, _, _ = ocp.transcribe(ca.MX)
+        solver = ca.nlpsol("ocp", self.plugin, nlp, self.options)
+        if compile_code:  # nlpsol's function cache, prepopulated with the compiled oracles
+            cache = {name: compile_function(solver.get_function(name)) for name in self.oracles}
+            solver = ca.nlpsol("ocp", self.plugin, nlp, {**self.options, "cache": cache})
+        self.solver = solver
+        self.options["compile"] = compile_code
+
+    def plugin_options(self, ocp: OptimalControlProblem) -> dict[str, Any]:
+        """Options that depend on the problem."""
+        return {}
+
+    def time_limit_option(self, seconds: float) -> dict[str, Any]:
+        """The plugin's wall-time limit option."""
+        return {}
+
+    def solve(self, x0: np.ndarray, w_guess: np.ndarray, lam_guess: np.ndarray | None) -> Solution:
+        """One solve to convergence from the warm start."""
+        ocp = self.ocp
+        args = dict(x0=w_guess, p=ocp.parameters(x0), lbx=ocp.lbw, ubx=ocp.ubw, lbg=self.lbg, ubg=self.ubg)
+        if lam_guess is not None:
+            args["lam_g0"] = lam_guess
+        start = time.perf_counter()
+        try:
+            out = self.solver(**args)
+        except RuntimeError as e:  # evaluation errors (NaN in the model) come as exceptions
+            return Solution(
+                w_guess,
+                np.zeros(len(self.lbg)),
+                False,
+                f"error: {e}",
+                0,
+                time.perf_counter() - start,
+                float("nan"),
+            )
+        elapsed = time.perf_counter() - start
+        stats = self.solver.stats()
+        w = np.array(out["x"]).ravel()
+        return Solution(
+            w=w,
+            lam_g=np.array(out["lam_g"]).ravel(),
+            success=bool(stats["success"]) and bool(np.all(np.isfinite(w))),
+            status=str(stats["return_status"]),
+            iterations=int(stats.get("iter_count", 0)),
+            solve_time=elapsed,
+            objective=float(out["f"]),
+        )
+
+
+@register("ipopt")
+class IpoptBackend(NlpsolBackend):
+    """IPOPT (interior point, L-BFGS Hessian, MUMPS): the reference back-end."""
+
+    name = "ipopt"
+    plugin = "ipopt"
+    defaults = IPOPT_DEFAULTS
+
+    def time_limit_option(self, seconds: float) -> dict[str, Any]:
+        """IPOPT's wall-time limit."""
+        return {"ipopt.max_wall_time": float(seconds)}
+
+
+@register("fatrop")
+class FatropBackend(NlpsolBackend):
+    """fatrop: structure-exploiting interior point for optimal control (exact Hessian, Riccati)."""
+
+    name = "fatrop"
+    plugin = "fatrop"
+    defaults = FATROP_DEFAULTS
+    oracles = ("nlp_jac_g", "nlp_grad_f", "nlp_hess_l")
+
+    def plugin_options(self, ocp: OptimalControlProblem) -> dict[str, Any]:
+        """The gap rows are equalities; fatrop detects the stage structure from them."""
+        return {"equality": list(ocp.equality)}

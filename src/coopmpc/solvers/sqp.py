@@ -1,0 +1,228 @@
+"""Sequential quadratic programming with HPIPM: ``sqp`` (converged) and ``rti`` (real-time iteration).
+
+Both linearise the stage-wise NLP of :meth:`OptimalControlProblem.transcribe` (MX:
+the RK4 step and the constraints are function calls, so their derivatives are
+generated once per function, not expanded through the whole horizon), take the
+Gauss-Newton Hessian (the cost is quadratic, so it is the cost's exact Hessian and
+constant; the constraints' curvature is left out, as in acados' default) and solve
+the QP with HPIPM's Riccati-based interior-point method through CasADi's ``conic``.
+
+- ``sqp`` iterates to convergence with a backtracking line search on the
+  l1 merit function ``J + mu |violation|_1``.
+- ``rti`` takes one full SQP step per sample from the shifted previous solution,
+  as acados' SQP_RTI: the *preparation* (linearisation at the shifted guess) does
+  not need the new measurement, only the *feedback* (the QP) does; both times are
+  reported. The first call is solved to convergence (an initialisation), and every
+  iterate's constraint violation is checked: above ``violation_tol`` the step is
+  reported as failed and the controller falls back.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from coopmpc.codegen import compile_function
+from coopmpc.ocp import OptimalControlProblem
+from coopmpc.solvers import Solution, compile_by_default, register
+
+DEFAULTS: dict[str, Any] = {
+    "max_iter": 50,
+    "tol_step": 1e-6,
+    "tol_violation": 1e-8,
+    "violation_tol": 1.0,  # rti: largest acceptable constraint violation of an iterate
+    "hpipm": {
+        "iter_max": 100,
+        "mode": "robust",
+        "res_g_max": 1e-8,
+        "res_b_max": 1e-8,
+        "res_d_max": 1e-8,
+        "res_m_max": 1e-8,
+    },
+}
+
+
+@contextlib.contextmanager
+def _silenced_stdout() -> Iterator[None]:
+    """Silence the C-level standard output (CasADi's HPIPM interface prints its set-up there)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+class GaussNewtonQP:
+    """Linearisation of the OCP and its QP, built (and compiled) once."""
+
+    def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
+        self.ocp = ocp
+        nlp, self.lbg, self.ubg, _, ng_stage = ocp.transcribe(ca.MX)
+        w, p = nlp["x"], nlp["p"]
+        lin = ca.Function(
+            "coopmpc_lin", [w, p], [nlp["g"], ca.jacobian(nlp["g"], w), ca.gradient(nlp["f"], w)]
+        )
+        res = ca.Function("coopmpc_res", [w, p], [nlp["g"], nlp["f"]])
+        if options["compile"]:
+            lin, res = compile_function(lin), compile_function(res)
+        self.lin, self.res = lin, res
+        H = ca.Function("H", [ocp.nlp["x"], ocp.nlp["p"]], [ca.hessian(ocp.nlp["f"], ocp.nlp["x"])[0]])
+        self.H = ca.DM(H(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des)))
+        _, A, _ = lin(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des))
+        N, nx, nu = ocp.N, ocp.system.nx, ocp.system.nu
+        qp_opts = {
+            "N": N,
+            "nx": [nx] * (N + 1),
+            "nu": [nu] * N + [0],
+            "ng": ng_stage,
+            "hpipm": dict(options["hpipm"]),
+            "error_on_fail": False,
+        }
+        with _silenced_stdout():  # set-up and first call (memory allocation) print the structure
+            self.qp = ca.conic("ocp_qp", "hpipm", {"h": self.H.sparsity(), "a": A.sparsity()}, qp_opts)
+            self.qp(
+                h=self.H, g=np.zeros(ocp.layout.nw), a=A, lba=self.lbg, uba=self.ubg, lbx=ocp.lbw, ubx=ocp.ubw
+            )
+        self.x0_rows = slice(nx, 2 * nx)  # g = [gap_0, x_0 - x(t_i), ...]
+
+    def violation(self, g: np.ndarray) -> float:
+        """Largest violation of lbg <= g <= ubg."""
+        return float(np.max(np.maximum(np.maximum(self.lbg - g, g - self.ubg), 0.0), initial=0.0))
+
+    def l1_violation(self, g: np.ndarray) -> float:
+        """Sum of the violations (the l1 merit term)."""
+        return float(np.sum(np.maximum(np.maximum(self.lbg - g, g - self.ubg), 0.0)))
+
+    def step(
+        self, w: np.ndarray, g: np.ndarray, A: ca.DM, grad: ca.DM
+    ) -> tuple[np.ndarray, np.ndarray, bool, str]:
+        """QP step d from w (linearised as g, A, grad); returns (d, lam_g, success, status)."""
+        ocp = self.ocp
+        sol = self.qp(
+            h=self.H, g=grad, a=A, lba=self.lbg - g, uba=self.ubg - g, lbx=ocp.lbw - w, ubx=ocp.ubw - w
+        )
+        st = self.qp.stats()
+        d = np.array(sol["x"]).ravel()
+        ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(d)))
+        return d, np.array(sol["lam_a"]).ravel(), ok, str(st.get("return_status", ""))
+
+
+class _SqpBase:
+    """Shared set-up of the two SQP back-ends."""
+
+    name = "sqp"
+
+    def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
+        merged = {**DEFAULTS, "compile": compile_by_default(), **options}
+        merged["hpipm"] = {**DEFAULTS["hpipm"], **options.get("hpipm", {})}
+        self.options = merged
+        self.ocp = ocp
+        self.time_limit = time_limit
+        self.gn = GaussNewtonQP(ocp, merged, time_limit)
+
+    def converge(self, x0: np.ndarray, w: np.ndarray, start: float) -> Solution:
+        """Full SQP with an l1-merit backtracking line search."""
+        gn, ocp, opt = self.gn, self.ocp, self.options
+        p = ocp.parameters(x0)
+        mu = 10.0
+        lam = np.zeros(len(gn.lbg))
+        status = "max_iter"
+        it = 0
+        for it in range(1, opt["max_iter"] + 1):
+            g, A, grad = gn.lin(w, p)
+            g = np.array(g).ravel()
+            d, lam, ok, qp_status = gn.step(w, g, A, grad)
+            if not ok:
+                return Solution(
+                    w, lam, False, f"QP failed: {qp_status}", it, time.perf_counter() - start, np.nan
+                )
+            mu = max(mu, 1.1 * float(np.max(np.abs(lam), initial=0.0)))
+            J0 = float(ocp.objective(w, p))
+            phi0 = J0 + mu * gn.l1_violation(g)
+            slope = float(np.dot(np.array(grad).ravel(), d)) - mu * gn.l1_violation(g)
+            alpha = 1.0
+            while True:
+                g_new, J_new = gn.res(w + alpha * d, p)
+                phi = float(J_new) + mu * gn.l1_violation(np.array(g_new).ravel())
+                if phi <= phi0 + 1e-4 * alpha * min(slope, 0.0) or alpha < 1e-4:
+                    break
+                alpha *= 0.5
+            w = w + alpha * d
+            viol = gn.violation(np.array(g_new).ravel())
+            if np.max(np.abs(d)) < opt["tol_step"] and viol < opt["tol_violation"]:
+                status = "converged"
+                break
+            if self.time_limit is not None and time.perf_counter() - start > self.time_limit:
+                status = "time limit"
+                break
+        g, J = gn.res(w, p)
+        viol = gn.violation(np.array(g).ravel())
+        success = status == "converged"
+        return Solution(w, lam, success, status, it, time.perf_counter() - start, float(J))
+
+
+@register("sqp")
+class SqpBackend(_SqpBase):
+    """Gauss-Newton SQP with HPIPM, iterated to convergence."""
+
+    name = "sqp"
+
+    def solve(self, x0: np.ndarray, w_guess: np.ndarray, lam_guess: np.ndarray | None) -> Solution:
+        """Solve the OCP to convergence from the warm start."""
+        return self.converge(x0, np.array(w_guess, float), time.perf_counter())
+
+
+@register("rti")
+class RtiBackend(_SqpBase):
+    """Real-time iteration: one Gauss-Newton SQP step with HPIPM per sample."""
+
+    name = "rti"
+
+    def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
+        super().__init__(ocp, options, time_limit)
+        self.initialised = False
+        self.last_feedback_time = float("nan")
+        self.last_preparation_time = float("nan")
+
+    def solve(self, x0: np.ndarray, w_guess: np.ndarray, lam_guess: np.ndarray | None) -> Solution:
+        """One SQP step; the very first call is solved to convergence."""
+        start = time.perf_counter()
+        if not self.initialised:
+            sol = self.converge(x0, np.array(w_guess, float), start)
+            self.initialised = sol.success
+            return sol
+        gn, ocp = self.gn, self.ocp
+        w = np.array(w_guess, float)
+        p = ocp.parameters(x0)
+        # preparation: linearise at the shifted guess (independent of the new measurement but
+        # for the rows x_0 - x(t_i), which are linear and updated in the feedback phase)
+        g, A, grad = gn.lin(w, p)
+        g = np.array(g).ravel()
+        prep = time.perf_counter()
+        # feedback: the QP with the measured state
+        g[gn.x0_rows] = w[ocp.layout.x_index(0)] - x0
+        d, lam, ok, qp_status = gn.step(w, g, A, grad)
+        done = time.perf_counter()
+        self.last_preparation_time, self.last_feedback_time = prep - start, done - prep
+        if not ok:
+            return Solution(w, lam, False, f"QP failed: {qp_status}", 1, done - start, np.nan)
+        w = w + d
+        g_new, J = gn.res(w, p)
+        viol = gn.violation(np.array(g_new).ravel())
+        elapsed = time.perf_counter() - start
+        if viol > self.options["violation_tol"]:
+            return Solution(
+                w, lam, False, f"iterate violates constraints by {viol:.2e}", 1, elapsed, float(J)
+            )
+        return Solution(w, lam, True, f"rti step (violation {viol:.1e})", 1, elapsed, float(J))

@@ -1,0 +1,93 @@
+"""Every back-end solves a small problem to the same solution as ipopt; compiled code and its fallback."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from coopmpc import codegen
+from coopmpc.ocp import OptimalControlProblem
+from coopmpc.scenario import load_scenario
+from coopmpc.solvers import BACKENDS, make_backend
+
+
+def near_goal(scenario):
+    """A consistent state 0.3 m and 0.05 rad from the goal, at rest: a small problem."""
+    s = scenario.system
+    x_O = np.array(scenario.object_pose_des) + np.array([-0.3, 0.2, 0.02, 0.05])
+    q, residual = s.inverse_kinematics(x_O, scenario.x_des()[2 * s.m :])
+    assert residual < 1e-10
+    return s.state(x_O, np.zeros(s.m), q)
+
+
+@pytest.fixture(scope="module", params=["paper-1", "paper-2"])
+def problem(request):
+    sc = load_scenario(request.param)
+    ocp = OptimalControlProblem(sc)
+    x0 = near_goal(sc)
+    reference = make_backend("ipopt", ocp).solve(x0, ocp.initial_guess(x0), None)
+    assert reference.success
+    return sc, ocp, x0, reference
+
+
+def test_all_back_ends_are_registered():
+    assert {"ipopt", "fatrop", "sqp", "rti"} <= set(BACKENDS)
+
+
+@pytest.mark.parametrize("name", ["fatrop", "sqp", "rti"])
+def test_back_end_reaches_the_ipopt_solution(problem, name):
+    sc, ocp, x0, reference = problem
+    sol = make_backend(name, ocp).solve(x0, ocp.initial_guess(x0), None)  # rti: first call converges
+    assert sol.success, sol.status
+    assert abs(sol.objective - reference.objective) <= 1e-6 * abs(reference.objective)
+    np.testing.assert_allclose(sol.w, reference.w, atol=1e-4)
+
+
+def test_rti_reports_the_constraint_violation_of_its_iterate(problem):
+    sc, ocp, x0, reference = problem
+    rti = make_backend("rti", ocp)
+    rti.solve(x0, ocp.initial_guess(x0), None)
+    x1 = x0.copy()
+    x1[sc.system.m : 2 * sc.system.m] += 0.05  # a disturbance: the shifted plan is no longer optimal
+    sol = rti.solve(x1, ocp.shifted_guess(reference.w, x1), None)
+    assert sol.iterations == 1 and sol.success
+    assert "violation" in sol.status
+    assert rti.last_feedback_time > 0 and rti.last_preparation_time > 0
+
+
+def test_rti_fails_honestly_when_its_iterate_is_far_from_feasible(problem):
+    sc, ocp, x0, reference = problem
+    rti = make_backend("rti", ocp, {"violation_tol": 1e-12})
+    rti.solve(x0, ocp.initial_guess(x0), None)
+    x1 = x0.copy()
+    x1[sc.system.m : 2 * sc.system.m] += 0.05
+    sol = rti.solve(x1, ocp.shifted_guess(reference.w, x1), None)
+    assert not sol.success and "violates" in sol.status
+
+
+def test_compiled_back_end_matches_the_virtual_machine(tmp_path, monkeypatch):
+    """ipopt with its oracles compiled to C (cached in tmp_path) gives the same solution."""
+    monkeypatch.setenv("COOPMPC_CACHE", str(tmp_path))
+    sc = load_scenario("paper-2")
+    ocp = OptimalControlProblem(sc)
+    x0 = near_goal(sc)
+    vm = make_backend("ipopt", ocp, {"compile": False}).solve(x0, ocp.initial_guess(x0), None)
+    compiled = make_backend("ipopt", ocp, {"compile": True}, None)
+    assert any(tmp_path.glob("*.so")), "nothing was compiled"
+    sol = compiled.solve(x0, ocp.initial_guess(x0), None)
+    assert sol.success and abs(sol.objective - vm.objective) <= 1e-9 * abs(vm.objective)
+
+
+def test_missing_compiler_warns_and_still_solves(monkeypatch, tmp_path):
+    monkeypatch.setenv("COOPMPC_CACHE", str(tmp_path))
+    monkeypatch.setattr(codegen, "find_compiler", lambda: None)
+    sc = load_scenario("paper-2")
+    ocp = OptimalControlProblem(sc)
+    x0 = near_goal(sc)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        backend = make_backend("ipopt", ocp, {"compile": True})
+    assert any(issubclass(w.category, codegen.CompileWarning) for w in caught)
+    assert backend.solve(x0, ocp.initial_guess(x0), None).success
