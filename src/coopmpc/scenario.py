@@ -11,12 +11,20 @@ from __future__ import annotations
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import casadi as ca
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from coopmpc.geometry import ellipsoid_shape, euler_to_rotation
 from coopmpc.object import Body, RigidObject
@@ -44,6 +52,14 @@ def _spd(matrix: Any, field: str, allow_psd: bool = False) -> np.ndarray:
         kind = "positive semidefinite" if allow_psd else "positive definite"
         raise ValueError(f"{field} is not {kind} (smallest eigenvalue {lo:.3g})")
     return A
+
+
+def _check_spd_inertia(v: Any) -> Any:
+    _spd(v, "inertia")
+    return v
+
+
+SpdInertia = Annotated[list[list[float]] | Vec3, AfterValidator(_check_spd_inertia)]
 
 
 class Strict(BaseModel):
@@ -124,14 +140,8 @@ class BaseSpec(Strict):
 
     dofs: list[Literal["x", "y", "z", "phi", "theta", "psi"]]
     mass: float = Field(gt=0)
-    inertia: list[list[float]] | Vec3 = (1.0, 1.0, 1.0)
+    inertia: SpdInertia = (1.0, 1.0, 1.0)
     mount: Origin = Origin()
-
-    @field_validator("inertia")
-    @classmethod
-    def _inertia_spd(cls, v: Any) -> Any:
-        _spd(v, "inertia")
-        return v
 
 
 class EllipsoidSpec(Strict):
@@ -193,14 +203,8 @@ class ObjectSpec(Strict):
     """The grasped object."""
 
     mass: float = Field(gt=0)
-    inertia: list[list[float]] | Vec3
+    inertia: SpdInertia
     body: EllipsoidSpec
-
-    @field_validator("inertia")
-    @classmethod
-    def _inertia_spd(cls, v: Any) -> Any:
-        _spd(v, "inertia")
-        return v
 
 
 class Weights(Strict):
