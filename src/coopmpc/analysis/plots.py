@@ -191,7 +191,7 @@ def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None =
         fig, ax = plt.subplots(figsize=(8, 4.5))
         for name, d in clear.items():
             ax.plot(t, d, label=name)
-        ax.axhline(0.0, color="r", lw=1, label="contact")
+        ax.axhline(0.0, color="k", ls="--", lw=1, label="contact (0 m)")
         ax.set_xlabel("time t [s]")
         ax.set_ylabel("clearance [m]")
         ax.set_title(f"{title_run}: exact clearance between bounding ellipsoids")
