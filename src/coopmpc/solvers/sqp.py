@@ -37,7 +37,8 @@ DEFAULTS: dict[str, Any] = {
     "max_iter": 50,
     "tol_step": 1e-6,
     "tol_violation": 1e-8,
-    "violation_tol": 1.0,  # rti: largest acceptable constraint violation of an iterate
+    "violation_tol": 1.0,
+    "regularization": 1e-6,  # rti: largest acceptable constraint violation of an iterate
     "hpipm": {
         "iter_max": 100,
         "mode": "robust",
@@ -78,7 +79,10 @@ class GaussNewtonQP:
             lin, res = compile_function(lin), compile_function(res)
         self.lin, self.res = lin, res
         H = ca.Function("H", [ocp.nlp["x"], ocp.nlp["p"]], [ca.hessian(ocp.nlp["f"], ocp.nlp["x"])[0]])
-        self.H = ca.DM(H(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des)))
+        H = np.array(H(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des)))
+        # P is only semidefinite (zero on the redundant q block of x_N): regularise the QP there
+        H += options["regularization"] * np.eye(len(H))
+        self.H = ca.DM(H)
         _, A, _ = lin(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des))
         N, nx, nu = ocp.N, ocp.system.nx, ocp.system.nu
         qp_opts = {
@@ -109,9 +113,13 @@ class GaussNewtonQP:
     ) -> tuple[np.ndarray, np.ndarray, bool, str]:
         """QP step d from w (linearised as g, A, grad); returns (d, lam_g, success, status)."""
         ocp = self.ocp
-        sol = self.qp(
-            h=self.H, g=grad, a=A, lba=self.lbg - g, uba=self.ubg - g, lbx=ocp.lbw - w, ubx=ocp.ubw - w
-        )
+        lba, uba = self.lbg - g, self.ubg - g
+        lbx, ubx = ocp.lbw - w, ocp.ubw - w
+        # the initial state as a bound on x_0 (HPIPM's own form) rather than as constraint rows
+        x0 = ocp.layout.x_index(0)
+        lbx[x0] = ubx[x0] = -g[self.x0_rows]
+        lba[self.x0_rows], uba[self.x0_rows] = -np.inf, np.inf
+        sol = self.qp(h=self.H, g=grad, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
         st = self.qp.stats()
         d = np.array(sol["x"]).ravel()
         ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(d)))
