@@ -79,10 +79,11 @@ class GaussNewtonQP:
             lin, res = compile_function(lin), compile_function(res)
         self.lin, self.res = lin, res
         H = ca.Function("H", [ocp.nlp["x"], ocp.nlp["p"]], [ca.hessian(ocp.nlp["f"], ocp.nlp["x"])[0]])
-        H = np.array(H(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des)))
-        # P is only semidefinite (zero on the redundant q block of x_N): regularise the QP there
-        H += options["regularization"] * np.eye(len(H))
-        self.H = ca.DM(H)
+        # P is only semidefinite (zero on the redundant q block of x_N): regularise the QP (the
+        # sum keeps H's stage-wise sparsity, which HPIPM needs)
+        self.H = H(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des)) + options[
+            "regularization"
+        ] * ca.DM.eye(ocp.layout.nw)
         _, A, _ = lin(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des))
         N, nx, nu = ocp.N, ocp.system.nx, ocp.system.nu
         qp_opts = {
