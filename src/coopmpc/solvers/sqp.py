@@ -36,16 +36,18 @@ from coopmpc.solvers import Solution, compile_by_default, register
 DEFAULTS: dict[str, Any] = {
     "max_iter": 50,
     "tol_step": 1e-6,
-    "tol_violation": 1e-8,
-    "violation_tol": 1.0,
-    "regularization": 1e-6,  # rti: largest acceptable constraint violation of an iterate
+    "tol_violation": 1e-6,
+    "violation_tol": 1.0,  # rti: largest acceptable constraint violation of an iterate
+    "regularization": 1e-6,  # added to the QP Hessian
+    # HPIPM boxes every state (infinite bounds become 1e8), which makes tighter residuals
+    # unreachable within its iteration limit on these problems
     "hpipm": {
-        "iter_max": 100,
+        "iter_max": 300,
         "mode": "robust",
-        "res_g_max": 1e-8,
-        "res_b_max": 1e-8,
-        "res_d_max": 1e-8,
-        "res_m_max": 1e-8,
+        "res_g_max": 1e-6,
+        "res_b_max": 1e-6,
+        "res_d_max": 1e-6,
+        "res_m_max": 1e-6,
     },
 }
 
