@@ -91,3 +91,15 @@ def test_missing_compiler_warns_and_still_solves(monkeypatch, tmp_path):
         backend = make_backend("ipopt", ocp, {"compile": True})
     assert any(issubclass(w.category, codegen.CompileWarning) for w in caught)
     assert backend.solve(x0, ocp.initial_guess(x0), None).success
+
+
+def test_qp_errors_are_reported_not_raised(problem, monkeypatch):
+    sc, ocp, x0, reference = problem
+    sqp = make_backend("sqp", ocp)
+
+    def broken(**kwargs):
+        raise RuntimeError("Error in Function::call for 'ocp_qp' [HpipmInterface]")
+
+    monkeypatch.setattr(sqp.gn, "qp", broken)
+    sol = sqp.solve(x0, ocp.initial_guess(x0), None)
+    assert not sol.success and "QP error" in sol.status

@@ -122,7 +122,12 @@ class GaussNewtonQP:
         x0 = ocp.layout.x_index(0)
         lbx[x0] = ubx[x0] = -g[self.x0_rows]
         lba[self.x0_rows], uba[self.x0_rows] = -np.inf, np.inf
-        sol = self.qp(h=self.H, g=grad, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        if not (np.all(np.isfinite(g)) and np.all(np.isfinite(np.array(grad)))):
+            return np.zeros_like(w), np.zeros(len(g)), False, "non-finite linearisation"
+        try:
+            sol = self.qp(h=self.H, g=grad, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        except RuntimeError as e:  # HPIPM errors come as exceptions; a failed solve, not a crash
+            return np.zeros_like(w), np.zeros(len(g)), False, f"QP error: {str(e).splitlines()[-1][:80]}"
         st = self.qp.stats()
         d = np.array(sol["x"]).ravel()
         ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(d)))
