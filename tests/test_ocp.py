@@ -8,7 +8,7 @@ import pytest
 import scipy.linalg
 
 from coopmpc.constraints import COLLISION_KINDS
-from coopmpc.ocp import OptimalControlProblem, minimal_coordinates, rk4_step
+from coopmpc.ocp import OptimalControlProblem, linearisation, minimal_coordinates, rk4_step
 from coopmpc.scenario import load_scenario
 from coopmpc.simulate import Plant
 from coopmpc.solvers import make_backend
@@ -73,12 +73,7 @@ def test_riccati_weight_solves_the_riccati_equation_and_stabilises(scenario, ocp
     assert np.linalg.eigvalsh(P)[0] > -1e-9
     Pz = P[: 2 * m, : 2 * m]
     assert np.linalg.eigvalsh(Pz)[0] > 0
-    jac = ca.Function(
-        "AB",
-        [system.x_sym, system.u_sym],
-        [ca.jacobian(system.f_expr, system.x_sym), ca.jacobian(system.f_expr, system.u_sym)],
-    )
-    A, B = (np.array(v) for v in jac(ocp.x_des, ocp.u_hold))
+    A, B = linearisation(system, ocp.x_des, ocp.u_hold)
     T = minimal_coordinates(system, ocp.x_des)
     Az, Bz = (A @ T)[: 2 * m], B[: 2 * m]
     n = 2 * m

@@ -69,6 +69,17 @@ def _diag(value: float | list[float], size: int) -> np.ndarray:
     return np.diag(np.full(size, float(value)) if np.isscalar(value) else np.asarray(value, float))
 
 
+def linearisation(system: System, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) = (df/dx, df/du) at (x, u)."""
+    jac = ca.Function(
+        "AB",
+        [system.x_sym, system.u_sym],
+        [ca.jacobian(system.f_expr, system.x_sym), ca.jacobian(system.f_expr, system.u_sym)],
+    )
+    A, B = jac(x, u)
+    return np.array(A), np.array(B)
+
+
 def minimal_coordinates(system: System, x_des: np.ndarray) -> np.ndarray:
     """T (nx x 2m): state perturbations tangent to the grasp constraint, dx = T dz, z = (x_O, v_O).
 
@@ -76,11 +87,7 @@ def minimal_coordinates(system: System, x_des: np.ndarray) -> np.ndarray:
     K = (dq/dt)/(dv_O) (dv_O/dx_O_dot) = (df_3/dv_O) J_Or at the goal.
     """
     m = system.m
-    A = np.array(
-        ca.Function("A", [system.x_sym, system.u_sym], [ca.jacobian(system.f_expr, system.x_sym)])(
-            x_des, np.zeros(system.nu)
-        )
-    )
+    A, _ = linearisation(system, x_des, np.zeros(system.nu))
     dq_dv = A[2 * m :, m : 2 * m]
     dxO_dv = A[:m, m : 2 * m]  # J_Or^-1
     K = dq_dv @ np.linalg.inv(dxO_dv)
@@ -106,12 +113,7 @@ def riccati_terminal_weight(
     u_f = u_des - K e is the terminal controller of Theorem 1.
     """
     m = system.m
-    jac = ca.Function(
-        "AB",
-        [system.x_sym, system.u_sym],
-        [ca.jacobian(system.f_expr, system.x_sym), ca.jacobian(system.f_expr, system.u_sym)],
-    )
-    A, B = (np.array(v) for v in jac(x_des, u_des))
+    A, B = linearisation(system, x_des, u_des)
     T = minimal_coordinates(system, x_des)
     Az, Bz = (A @ T)[: 2 * m], B[: 2 * m]
     nz, nu = Az.shape[0], Bz.shape[1]
