@@ -10,13 +10,16 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from coopmpc.analysis.metrics import compute_metrics
-from coopmpc.scenario import load_scenario
+from coopmpc.scenario import Scenario, load_scenario, parse_scenario
 from coopmpc.simulate import simulate
+from coopmpc.solvers import compile_by_default
 
 COLUMNS = (
     ("scenario", "{}"),
@@ -88,10 +91,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, help="simulated time [s] (default: each scenario's)")
     parser.add_argument("--out", type=Path, help="keep each run's result in this folder")
     parser.add_argument("--json", type=Path, help="also write the rows as JSON")
+    parser.add_argument(
+        "--scaling",
+        action="store_true",
+        help="instead: solve time against team size (2-8 agents) and horizon (3-50 intervals)",
+    )
 
 
 def run_from_args(args: argparse.Namespace) -> int:
-    """Run the benchmark and print its table."""
+    """Run the benchmark (or the scaling study) and print its table."""
+    if args.scaling:
+        rows = scaling_study(args.solvers)
+        cols = ("study", "value", "solver", "nx", "median ms", "real-time x", "fallbacks")
+        print("  ".join(f"{c:>11}" for c in cols))
+        for r in rows:
+            print("  ".join(f"{r[c]:>11.2f}" if isinstance(r[c], float) else f"{r[c]:>11}" for c in cols))
+        out = args.out or Path(".")
+        out.mkdir(parents=True, exist_ok=True)
+        print(f"plot: {plot_scaling(rows, out / 'scaling.png')}")
+        if args.json:
+            args.json.write_text(json.dumps(rows, indent=2))
+        return 0
     rows = run_benchmark(args.scenarios, args.solvers, args.duration, args.out)
     print(format_table(rows))
     if args.json:
@@ -108,3 +128,97 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def team_scenario(n_agents: int, intervals: int | None = None) -> Scenario:
+    """paper-2's team generalised to n agents: a line of agents on each side of a plate.
+
+    ceil(n/2) agents grasp the -y side and floor(n/2) the +y side, 1 m apart along x
+    (their 0.8 m wide bodies keep a 0.2 m margin), as agents 1 and 3 of paper-2; the
+    plate grows with the team (0.2 kg per agent) and moves 5 m along x, like paper-2.
+    """
+    if n_agents < 2:
+        raise ValueError(f"a team needs at least 2 agents, got {n_agents}")
+    data = yaml.safe_load((resources.files("coopmpc") / "scenarios" / "paper-2.yaml").read_text())
+    data = json.loads(json.dumps(data))  # unshare the YAML anchors
+    minus, plus = data["agents"][0], data["agents"][1]
+    n_minus, n_plus = (n_agents + 1) // 2, n_agents // 2
+    agents = []
+    for template, count in ((minus, n_minus), (plus, n_plus)):
+        for j in range(count):
+            a = json.loads(json.dumps(template))
+            dx = j - (count - 1) / 2
+            a["name"] = f"agent{len(agents) + 1}"
+            a["grasp"]["xyz"][0] = dx
+            a["q0"][0] = dx
+            a["q_des"][0] = dx + 5.0
+            agents.append(a)
+    data["agents"] = agents
+    data["name"] = f"team-{n_agents}" + (f"-N{intervals}" if intervals else "")
+    data["object"]["mass"] = 0.2 * n_agents
+    data["object"]["body"]["semi_axes"] = [0.5 * n_minus + 0.25, 0.15, 0.75]
+    if intervals is not None:
+        data["controller"]["horizon"] = round(intervals * data["controller"]["h"], 10)
+    return parse_scenario(data, data["name"])
+
+
+def scaling_study(
+    solvers: list[str],
+    agents: tuple[int, ...] = (2, 3, 4, 6, 8),
+    horizons: tuple[int, ...] = (3, 5, 10, 20, 50),
+    steps: int = 6,
+) -> list[dict]:
+    """Median solve time per step (first, cold solve left out) over short closed loops."""
+    rows = []
+    variants = [("agents", n, team_scenario(n)) for n in agents]
+    variants += [("horizon", n, team_scenario(3, n)) for n in horizons]
+    for study, value, sc in variants:
+        for solver in solvers:
+            result = simulate(sc, solver=solver, duration=steps * sc.controller.h)
+            st = result.solve_time[1:] if len(result.solve_time) > 1 else result.solve_time
+            rows.append(
+                {
+                    "study": study,
+                    "value": value,
+                    "solver": solver,
+                    "median ms": 1e3 * float(np.median(st)),
+                    "fallbacks": int(np.sum(result.fallback)),
+                    "nx": sc.system.nx,
+                    "real-time x": sc.controller.h / float(np.median(st)),
+                }
+            )
+    return rows
+
+
+def plot_scaling(rows: list[dict], path: Path) -> Path:
+    """Solve time against team size and against horizon length, log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, study, label in (
+        (axes[0], "agents", "agents N (horizon 5)"),
+        (axes[1], "horizon", "horizon intervals (N = 3 agents)"),
+    ):
+        for solver in sorted({r["solver"] for r in rows}):
+            pts = [
+                (r["value"], r["median ms"]) for r in rows if r["study"] == study and r["solver"] == solver
+            ]
+            if pts:
+                ax.plot(*zip(*pts, strict=True), "o-", label=solver)
+        ax.set_yscale("log")
+        ax.set_xlabel(label)
+        ax.set_ylabel("median solve time per step [ms]")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    for ax in axes:
+        ax.axhline(100.0, color="r", ls="--", lw=1)
+        ax.text(ax.get_xlim()[0], 110, " h = 100 ms (real time)", color="r", fontsize=8)
+    code = "compiled code" if compile_by_default() else "CasADi virtual machine (COOPMPC_COMPILE=0)"
+    fig.suptitle(f"coopmpc scaling (paper-2's line of agents), {code}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,39 @@
+"""The benchmark's generated teams are valid scenarios; the table prints every column."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from coopmpc.bench import COLUMNS, format_table, team_scenario
+
+
+@pytest.mark.parametrize("n", [2, 5, 8])
+def test_generated_teams_are_valid_and_holdable(n):
+    sc = team_scenario(n)  # parse_scenario validates grasps, clearances, bounds
+    assert len(sc.agents) == n and sc.system.nx == 8 + 4 * n
+    u = sc.system.holding_wrench(sc.x0())
+    assert np.abs(u).max() <= 5.0  # at most half the input bound, as the paper scenarios
+    r = np.array(sc.system.grasp_residual(sc.x_des()))
+    assert np.abs(r).max() < 1e-9
+
+
+def test_horizon_variant():
+    assert team_scenario(3, 20).controller.intervals == 20
+
+
+def test_team_needs_two_agents():
+    with pytest.raises(ValueError, match="at least 2"):
+        team_scenario(1)
+
+
+def test_table_has_every_column():
+    row = {c: 1.0 for c, _ in COLUMNS} | {
+        "scenario": "s",
+        "solver": "ipopt",
+        "ok": "yes",
+        "speed-up": "1.0x",
+        "fallbacks": 0,
+    }
+    text = format_table([row])
+    assert all(c in text.splitlines()[0] for c, _ in COLUMNS)
