@@ -181,7 +181,7 @@ def state_constraint_report(scenario: Scenario, x: np.ndarray) -> list[str]:
 
     Joint bounds are strict, as the paper's (eps < a < pi/2 - eps): a state on one is rejected.
     """
-    cs = state_constraints(scenario, scenario.system)
+    cs = scenario.state_set
     g = np.array(cs.function(x)).ravel()
     messages = [
         f"{name} = {value:.6g} is outside [{lo:.6g}, {hi:.6g}]"

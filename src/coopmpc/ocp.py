@@ -202,7 +202,9 @@ class OptimalControlProblem:
         else:
             self.P = _diag(w.P, nx)
         self.F = rk4_step(system.f, self.h, ctrl.rk_substeps)
-        self.state_set: ConstraintSet = state_constraints(scenario, system)
+        self.state_set: ConstraintSet = (
+            scenario.state_set if system is scenario.system else state_constraints(scenario, system)
+        )
         u_lo, u_hi, self.torque_set = input_constraints(scenario, system)
 
         self._gamma = ctrl.collision_decay

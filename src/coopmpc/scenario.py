@@ -11,7 +11,7 @@ from __future__ import annotations
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -30,6 +30,9 @@ from coopmpc.geometry import ellipsoid_shape, euler_to_rotation
 from coopmpc.object import Body, RigidObject
 from coopmpc.robots import Chain, Joint, Link, base_joints, urdf_joints
 from coopmpc.system import Agent, Grasp, System, selection_matrix
+
+if TYPE_CHECKING:
+    from coopmpc.constraints import ConstraintSet
 
 Vec3 = tuple[float, float, float]
 
@@ -315,6 +318,14 @@ class Scenario(Strict):
     def nq(self) -> int:
         """Total number of joint coordinates."""
         return sum(len(a.q0) for a in self.agents)
+
+    @cached_property
+    def state_set(self) -> ConstraintSet:
+        """The state constraints of the scenario's system (built once, shared by the validation,
+        the OCP and the audit)."""
+        from coopmpc.constraints import state_constraints  # noqa: PLC0415 (constraints need System)
+
+        return state_constraints(self, self.system)
 
     @cached_property
     def system(self) -> System:

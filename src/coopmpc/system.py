@@ -181,21 +181,18 @@ class System:
         pose = ca.DM(self.S.T) @ x_O
         return pose[:3], pose[3:]
 
-    def _sym(self, name: str, n: int) -> ca.SX:
-        return ca.SX.sym(name, n)
-
     # ------------------------------------------------------------------ build
     def _build(self) -> None:
         m, S = self.m, ca.DM(self.S)
-        x = self._sym("x", self.nx)
-        u = self._sym("u", self.nu)
+        x = ca.SX.sym("x", self.nx)
+        u = ca.SX.sym("u", self.nu)
         x_O, v_O, q = self.split(x)
         p_O, eta_O = self.full_pose(x_O)
         R_O = euler_to_rotation(eta_O)
         v6 = ca.DM(self.S.T) @ v_O
         self.agent_terms = []
         for i, agent in enumerate(self.agents):
-            qi, dqi = self._sym(f"q{i}", agent.chain.nq), self._sym(f"dq{i}", agent.chain.nq)
+            qi, dqi = ca.SX.sym(f"q{i}", agent.chain.nq), ca.SX.sym(f"dq{i}", agent.chain.nq)
             fr = forward_kinematics(agent.chain, qi)["ee"]
             J = S @ geometric_jacobian(fr, fr.p, agent.chain.nq)
             J_dot = time_derivative(J, qi, dqi)

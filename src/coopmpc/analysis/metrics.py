@@ -16,7 +16,6 @@ from coopmpc.constraints import (
     collision_pairs,
     input_constraints,
     pair_name,
-    state_constraints,
 )
 from coopmpc.geometry import ellipsoid_signed_distance
 from coopmpc.result import Result
@@ -117,7 +116,7 @@ def compute_metrics(result: Result, scenario: Scenario | None = None) -> Metrics
     if K and inside[-1]:
         outside = np.nonzero(~inside)[0]
         t_conv = float(result.t[outside[-1] + 1]) if len(outside) else float(result.t[0])
-    cs = state_constraints(scenario, system)
+    cs = scenario.state_set
     G = np.array(cs.function.map(K)(result.x.T)).T if K else np.zeros((0, len(cs.names)))
     bad = (G < cs.lower) | (G > cs.upper)
     collision = np.array([k in COLLISION_KINDS for k in cs.kinds])

@@ -69,7 +69,7 @@ def _silenced_stdout() -> Iterator[None]:
 class GaussNewtonQP:
     """Linearisation of the OCP and its QP, built (and compiled) once."""
 
-    def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
+    def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any]) -> None:
         self.ocp = ocp
         nlp, self.lbg, self.ubg, _, ng_stage = ocp.transcribe(ca.MX)
         w, p = nlp["x"], nlp["p"]
@@ -145,7 +145,7 @@ class _SqpBase:
         self.options = merged
         self.ocp = ocp
         self.time_limit = time_limit
-        self.gn = GaussNewtonQP(ocp, merged, time_limit)
+        self.gn = GaussNewtonQP(ocp, merged)
 
     def converge(self, x0: np.ndarray, w: np.ndarray, start: float) -> Solution:
         """Full SQP with an l1-merit backtracking line search."""
@@ -155,6 +155,7 @@ class _SqpBase:
         lam = np.zeros(len(gn.lbg))
         status = "max_iter"
         it = 0
+        J = float(ocp.objective(w, p))  # the cost at the current iterate, kept from the line search
         for it in range(1, opt["max_iter"] + 1):
             g, A, grad = gn.lin(w, p)
             g = np.array(g).ravel()
@@ -164,8 +165,7 @@ class _SqpBase:
                     w, lam, False, f"QP failed: {qp_status}", it, time.perf_counter() - start, np.nan
                 )
             mu = max(mu, 1.1 * float(np.max(np.abs(lam), initial=0.0)))
-            J0 = float(ocp.objective(w, p))
-            phi0 = J0 + mu * gn.l1_violation(g)
+            phi0 = J + mu * gn.l1_violation(g)
             slope = float(np.dot(np.array(grad).ravel(), d)) - mu * gn.l1_violation(g)
             alpha = 1.0
             while True:
@@ -174,7 +174,7 @@ class _SqpBase:
                 if phi <= phi0 + 1e-4 * alpha * min(slope, 0.0) or alpha < 1e-4:
                     break
                 alpha *= 0.5
-            w = w + alpha * d
+            w, J = w + alpha * d, float(J_new)
             viol = gn.violation(np.array(g_new).ravel())
             if np.max(np.abs(d)) < opt["tol_step"] and viol < opt["tol_violation"]:
                 status = "converged"
@@ -182,10 +182,7 @@ class _SqpBase:
             if self.time_limit is not None and time.perf_counter() - start > self.time_limit:
                 status = "time limit"
                 break
-        g, J = gn.res(w, p)
-        viol = gn.violation(np.array(g).ravel())
-        success = status == "converged"
-        return Solution(w, lam, success, status, it, time.perf_counter() - start, float(J))
+        return Solution(w, lam, status == "converged", status, it, time.perf_counter() - start, J)
 
 
 @register("sqp")
