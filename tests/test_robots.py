@@ -9,11 +9,7 @@ the task-space model keeps these properties; and an independent implementation
 
 from __future__ import annotations
 
-import os
-import sys
-import sysconfig
 import xml.etree.ElementTree as ET
-from functools import cache
 from pathlib import Path
 
 import casadi as ca
@@ -32,6 +28,9 @@ from coopmpc.robots import (
     geometric_jacobian,
     joint_space_dynamics,
     potential_energy,
+    resolve_urdf,
+    resolved_rates,
+    robot_model_dirs,
     rod_link,
     task_space_dynamics,
     urdf_joints,
@@ -265,24 +264,30 @@ def test_rod_link_is_a_thin_uniform_rod():
 # ----------------------------------------------------------------------------- task-space dynamics
 
 
+def task_space_function(chain: Chain, rows: slice, weight: str | np.ndarray | None = None) -> ca.Function:
+    """M, C, g of an agent with task rows of the 6-D Jacobian, their derivatives, and J^W."""
+    n = chain.nq
+    q, dq = ca.SX.sym("q", n), ca.SX.sym("dq", n)
+    ee = forward_kinematics(chain, q)["ee"]
+    J = geometric_jacobian(ee, ee.p, n)[rows, :]
+    B, N, g_q = joint_space_dynamics(chain, q, dq)
+    W = B if isinstance(weight, str) else weight
+    M, C, g = task_space_dynamics(J, B, N, g_q, q, dq, W)
+    J_w = resolved_rates(J, ca.DM.eye(J.shape[0]), W)
+    return ca.Function("ts", [q, dq], [M, C, g, time_derivative(M, q, dq), J, B, g_q, J_w])
+
+
 @pytest.fixture(scope="module")
 def task_space(paper_model):
-    """M, C, g of the paper's 4x4 agent and their derivatives, as a numeric function."""
-    chain = paper_model.chain
-    q, dq = ca.SX.sym("q", 4), ca.SX.sym("dq", 4)
-    ee = forward_kinematics(chain, q)["ee"]
-    J = geometric_jacobian(ee, ee.p, 4)[:4, :]
-    J_dot = time_derivative(J, q, dq)
-    B, N, g_q = joint_space_dynamics(chain, q, dq)
-    M, C, g = task_space_dynamics(J, J_dot, B, N, g_q)
-    return ca.Function("ts", [q, dq], [M, C, g, time_derivative(M, q, dq), J, B, g_q])
+    """The paper's 4x4 agent."""
+    return task_space_function(paper_model.chain, slice(0, 4))
 
 
 def test_task_space_inertia_and_skew_symmetry(task_space, rng):
     """M = J^-T B J^-1 SPD, M_dot - 2C skew, g = J^-T g_q (same power as the joint-space gravity)."""
     for _ in range(10):
         q = np.r_[rng.uniform(-3, 3, 2), rng.uniform(0.2, 1.4) * rng.choice([-1, 1]), rng.uniform(-1.5, 1.5)]
-        M, C, g, M_dot, J, B, g_q = (np.array(v) for v in task_space(q, rng.normal(size=4)))
+        M, C, g, M_dot, J, B, g_q, _ = (np.array(v) for v in task_space(q, rng.normal(size=4)))
         assert_spd(M, "M_i")
         Jinv = np.linalg.inv(J)
         np.testing.assert_allclose(M, Jinv.T @ B @ Jinv, rtol=1e-10, atol=1e-12)
@@ -290,10 +295,41 @@ def test_task_space_inertia_and_skew_symmetry(task_space, rng):
         np.testing.assert_allclose(g, Jinv.T @ g_q, atol=1e-10)
 
 
-def test_task_space_dynamics_needs_a_square_jacobian():
-    J = ca.SX.sym("J", 3, 4)
-    with pytest.raises(ValueError, match="square"):
-        task_space_dynamics(J, J, ca.SX.eye(4), ca.SX.zeros(4, 4), ca.SX.zeros(4))
+def test_redundant_agent_with_the_inertia_weight_is_the_papers_task_space_model(random_model, rng):
+    """9 joints, 6 task coordinates, W = B: J^W = Jbar, M = (J B^-1 J^T)^-1, g = M J B^-1 g_q."""
+    fn = task_space_function(random_model.chain, slice(0, 6), "inertia")
+    for _ in range(5):
+        q = random_model.random_q(rng)
+        M, C, g, M_dot, J, B, g_q, J_w = (np.array(v) for v in fn(q, rng.normal(size=9)))
+        assert J.shape == (6, 9)
+        np.testing.assert_allclose(J @ J_w, np.eye(6), atol=1e-9)
+        M_paper = np.linalg.inv(J @ np.linalg.solve(B, J.T))
+        np.testing.assert_allclose(M, M_paper, rtol=1e-8, atol=1e-10)
+        np.testing.assert_allclose(J_w, np.linalg.solve(B, J.T) @ M_paper, rtol=1e-8, atol=1e-10)
+        np.testing.assert_allclose(g, M_paper @ J @ np.linalg.solve(B, g_q), rtol=1e-8, atol=1e-9)
+        assert_spd(M, "M_i")
+        assert_skew(M_dot - 2 * C, 1e-8 * np.abs(M_dot).max(), "M_i_dot - 2 C_i")
+
+
+def test_weighted_resolution_is_the_least_weighted_norm_right_inverse(random_model, rng):
+    """With W = diag(w): q_dot = J^W v solves min q_dot^T W q_dot s.t. J q_dot = v (its KKT system)."""
+    w = rng.uniform(0.1, 10, 9)
+    fn = task_space_function(random_model.chain, slice(0, 6), np.diag(w))
+    for _ in range(5):
+        q = random_model.random_q(rng)
+        M, C, g, M_dot, J, B, g_q, J_w = (np.array(v) for v in fn(q, rng.normal(size=9)))
+        v = rng.normal(size=6)
+        kkt = np.block([[np.diag(w), J.T], [J, np.zeros((6, 6))]])
+        qdot = np.linalg.solve(kkt, np.r_[np.zeros(9), v])[:9]
+        np.testing.assert_allclose(J_w @ v, qdot, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(M, J_w.T @ B @ J_w, rtol=1e-10, atol=1e-10)
+        assert_skew(M_dot - 2 * C, 1e-8 * np.abs(M_dot).max(), "M_i_dot - 2 C_i")
+
+
+def test_resolved_rates_need_at_least_as_many_joints_as_task_coordinates():
+    J = ca.SX.sym("J", 4, 3)
+    with pytest.raises(ValueError, match="fewer joints than task coordinates"):
+        resolved_rates(J, ca.DM.eye(4))
 
 
 # ----------------------------------------------------------------------------- builders
@@ -309,41 +345,12 @@ def test_base_joints_reject_out_of_order_dofs():
 # ----------------------------------------------------------------------------- Pinocchio cross-check
 
 
-def _robot_dirs() -> list[Path]:
-    """Places example-robot-data may have installed its ``robots`` directory."""
-    dirs = []
-    if os.environ.get("EXAMPLE_ROBOT_DATA_MODEL_DIR"):
-        dirs.append(Path(os.environ["EXAMPLE_ROBOT_DATA_MODEL_DIR"]))
-    try:  # the Python package, when the wheel ships it
-        import example_robot_data  # noqa: PLC0415
-
-        loader = getattr(example_robot_data, "robots_loader", example_robot_data)
-        if getattr(loader, "EXAMPLE_ROBOT_DATA_MODEL_DIR", None):
-            dirs.append(Path(loader.EXAMPLE_ROBOT_DATA_MODEL_DIR))
-    except ImportError:
-        pass
-    prefixes = [
-        Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix",
-        Path(sys.prefix),
-        Path("/opt/openrobots"),
-    ]
-    try:  # pinocchio's own install prefix (cmeel wheels: .../cmeel.prefix/lib/pythonX.Y/site-packages)
-        import pinocchio  # noqa: PLC0415
-
-        prefixes += list(Path(pinocchio.__file__).resolve().parents)
-    except ImportError:
-        pass
-    dirs += [p / "share" / "example-robot-data" / "robots" for p in prefixes]
-    return dirs
-
-
-@cache
 def find_urdf(relative: str) -> Path | None:
     """The example-robot-data URDF at ``robots/<relative>``, or None."""
-    for d in _robot_dirs():
-        if (d / relative).is_file():
-            return d / relative
-    return None
+    try:
+        return resolve_urdf(f"package://{relative}", Path.cwd())
+    except FileNotFoundError:
+        return None
 
 
 def chain_only_urdf(path: Path, root: str, tip: str) -> str:
@@ -372,6 +379,16 @@ def chain_only_urdf(path: Path, root: str, tip: str) -> str:
 ROBOTS = [
     pytest.param("ur_description/urdf/ur5_robot.urdf", "base_link", "ee_link", 6, id="ur5"),
     pytest.param("panda_description/urdf/panda.urdf", "panda_link0", "panda_link8", 7, id="panda"),
+    pytest.param(
+        "tiago_description/robots/tiago_no_hand.urdf", "base_footprint", "arm_tool_link", 8, id="tiago"
+    ),
+    pytest.param(
+        "hextilt_description/urdf/hextilt_flying_arm_5.urdf",
+        "hextilt__base_link",
+        "flying_arm_5__gripper",
+        5,
+        id="hextilt_flying_arm_5",
+    ),
 ]
 
 
@@ -381,7 +398,7 @@ def test_against_pinocchio(relative, root, tip, n_joints):
     pin = pytest.importorskip("pinocchio", reason="Pinocchio (pip package 'pin') is not installed")
     path = find_urdf(relative)
     if path is None:
-        pytest.skip(f"example-robot-data's {relative} not found in {[str(d) for d in _robot_dirs()]}")
+        pytest.skip(f"example-robot-data's {relative} not found in {[str(d) for d in robot_model_dirs()]}")
     chain = Chain(tuple(urdf_joints(path, root, tip)))
     assert chain.nq == n_joints
     ours = Model(chain)

@@ -277,7 +277,7 @@ def singular_start(paper1) -> tuple[list[float], list[float], list[float]]:
 
 
 def test_start_at_a_singularity_is_rejected(data, paper1):
-    """a_11 = 0 alone (joint bounds relaxed, bodies shrunk): rejected for det(J^T J) < eps."""
+    """a_11 = 0 alone (joint bounds relaxed, bodies shrunk): rejected for det(J J^T) < eps."""
     x_O, q1, q2 = singular_start(paper1)
     data["object_pose0"], data["agents"][0]["q0"], data["agents"][1]["q0"] = x_O, q1, q2
     data["agents"][0]["bounds"]["q_lower"][2] = None  # let only the singularity constraint act
@@ -285,7 +285,7 @@ def test_start_at_a_singularity_is_rejected(data, paper1):
     for a, side in zip(data["agents"], (-1, 1), strict=True):  # no body overlap in this pose
         a["body"] = {"frame": "base", "center": [0, 0.3 * side, 0.6], "semi_axes": [0.4, 0.5, 1.0]}
     message = rejection(data)
-    assert "initial state: agent1 det(J^T J)" in message
+    assert "initial state: agent1 det(J J^T)" in message
     assert "joint bound" not in message and "clearance" not in message and "residual" not in message
 
 
@@ -294,7 +294,7 @@ def test_start_at_a1_zero_violates_the_joint_bound(data, paper1):
     x_O, q1, q2 = singular_start(paper1)
     data["object_pose0"], data["agents"][0]["q0"], data["agents"][1]["q0"] = x_O, q1, q2
     message = rejection(data)
-    assert "agent1.a1 joint bound" in message and "agent1 det(J^T J)" in message
+    assert "agent1.a1 joint bound" in message and "agent1 det(J J^T)" in message
 
 
 def test_unknown_builtin_name_is_rejected():

@@ -207,7 +207,7 @@ def test_jacobian_determinant_is_minus_l1_sin_a1(scenario, rng):
             assert J.shape == (4, 4)
             assert np.linalg.det(J) == pytest.approx(-L1 * np.sin(q[2]), abs=1e-12)
         qs.append(q)
-    # manipulability det(J^T J) = (l1 sin a1)^2 for every agent
+    # manipulability det(J J^T) = (l1 sin a1)^2 for every agent
     det = np.array(sy.manipulability(np.concatenate(qs))).ravel()
     np.testing.assert_allclose(det, [(L1 * np.sin(q[2])) ** 2 for q in qs], atol=1e-12)
 

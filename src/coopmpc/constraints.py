@@ -140,7 +140,7 @@ def state_constraints(scenario: Scenario, system: System) -> ConstraintSet:
     q_lo, q_hi = scenario.q_bounds()
     names_q = system.state_names[2 * system.m :]
     for i, a in enumerate(scenario.agents):
-        add(det[i], a.det_min, np.inf, f"{a.name} det(J^T J)", "singularity")
+        add(det[i], a.det_min, np.inf, f"{a.name} det(J J^T)", "singularity")
     for k, name in enumerate(names_q):
         if np.isfinite(q_lo[k]) or np.isfinite(q_hi[k]):
             add(q[k], q_lo[k], q_hi[k], f"{name} joint bound", "joint")

@@ -16,6 +16,9 @@ successive axes, so that the Jacobian of the whole chain with respect to
 
 from __future__ import annotations
 
+import os
+import sys
+import sysconfig
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -206,23 +209,52 @@ def time_derivative(expr: ca.SX, q: ca.SX, qdot: ca.SX) -> ca.SX:
     return ca.reshape(ca.jtimes(flat, q, qdot), expr.shape[0], expr.shape[1])
 
 
-def task_space_dynamics(J: ca.SX, J_dot: ca.SX, B: ca.SX, N: ca.SX, g_q: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
+def resolved_rates(J: ca.SX, X: ca.SX | ca.DM, weight: ca.SX | np.ndarray | None = None) -> ca.SX:
+    """J^W X: joint rates that produce the task rates X (columns) through J (redundancy resolution).
+
+    For a square J this is ``J^-1 X``. For a redundant agent (more joints than task
+    coordinates, J of full row rank) it is the weighted right inverse
+    ``J^W = W^-1 J^T (J W^-1 J^T)^-1``: of all ``q_dot`` with ``J q_dot = v`` the one of
+    least ``q_dot^T W q_dot``. ``weight`` is W (nq x nq, symmetric positive definite),
+    ``None`` for the identity; ``W = B_i`` gives the paper's dynamically consistent
+    inverse ``Jbar = B^-1 J^T M_i``.
+    """
+    rows, cols = J.shape
+    if rows == cols:
+        return ca.solve(J, X)
+    if rows > cols:
+        raise ValueError(
+            f"agent Jacobian is {rows}x{cols}: fewer joints than task coordinates; the agent cannot "
+            "follow the object: give it at least as many joints as the object has task coordinates"
+        )
+    W = ca.DM(weight) if isinstance(weight, np.ndarray) else weight
+    W_inv_Jt = J.T if W is None else ca.solve(W, J.T)
+    return W_inv_Jt @ ca.solve(J @ W_inv_Jt, X)
+
+
+def task_space_dynamics(
+    J: ca.SX,
+    B: ca.SX,
+    N: ca.SX,
+    g_q: ca.SX,
+    q: ca.SX,
+    qdot: ca.SX,
+    weight: ca.SX | np.ndarray | None = None,
+) -> tuple[ca.SX, ca.SX, ca.SX]:
     """Task-space M_i, C_i, g_i of eq. (manipulator task space dynamics).
 
-    ``M = (J B^-1 J^T)^-1``, ``C = M (J B^-1 N - J_dot) J^-1``,
-    ``g = M J B^-1 g_q``. J must be square (as many joints as task coordinates):
-    only then is the task-space model exact and ``q_dot = J^-1 v`` unique.
+    With ``J^W`` the resolution of :func:`resolved_rates` (``q_dot = J^W v``):
+    ``M = J^W^T B J^W``, ``C = J^W^T (B d/dt(J^W) + N J^W)``, ``g = J^W^T g_q``. For a
+    square J, ``J^W = J^-1`` and these are the paper's ``M = (J B^-1 J^T)^-1``,
+    ``C = M (J B^-1 N - J_dot) J^-1``, ``g = M J B^-1 g_q``; for a redundant J with
+    ``W = B`` they are the paper's too (``J^W = Jbar``). ``M_dot - 2 C`` is skew.
     """
-    if J.shape[0] != J.shape[1]:
-        raise ValueError(
-            f"task-space dynamics need a square agent Jacobian, got {J.shape[0]}x{J.shape[1]}: "
-            "give the agent as many joints as the object has task coordinates"
-        )
-    JBinv = ca.solve(B, J.T).T  # J B^-1 (B symmetric)
-    M = ca.inv(JBinv @ J.T)
+    J_w = resolved_rates(J, ca.DM.eye(J.shape[0]), weight)
+    J_w_dot = time_derivative(J_w, q, qdot)
+    M = J_w.T @ B @ J_w
     M = 0.5 * (M + M.T)
-    C = M @ (JBinv @ N - J_dot) @ ca.inv(J)
-    g = M @ (JBinv @ g_q)
+    C = J_w.T @ (B @ J_w_dot + N @ J_w)
+    g = J_w.T @ g_q
     return M, C, g
 
 
@@ -261,12 +293,45 @@ def _floats(text: str | None, n: int = 3) -> tuple[float, ...]:
     return tuple(float(v) for v in text.split()) if text else (0.0,) * n
 
 
-def urdf_joints(path: str | Path, root_link: str, tip_link: str) -> list[Joint]:
-    """Joints of the URDF chain from ``root_link`` to ``tip_link``, with masses and inertias.
+def robot_model_dirs() -> list[Path]:
+    """Folders searched for ``package://<package>/...`` URDF paths, in order.
 
-    Inertias are rotated into the link frame; fixed joints are kept (they carry
-    transforms and masses); ``continuous`` joints become unbounded revolute joints.
+    ``ROS_PACKAGE_PATH`` entries, ``EXAMPLE_ROBOT_DATA_MODEL_DIR``, then the ``robots``
+    folder of the example-robot-data package (``pip install coopmpc[robots]``) under the
+    Python prefixes and ``/opt/openrobots``.
     """
+    dirs = [Path(p) for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p]
+    if os.environ.get("EXAMPLE_ROBOT_DATA_MODEL_DIR"):
+        dirs.append(Path(os.environ["EXAMPLE_ROBOT_DATA_MODEL_DIR"]))
+    prefixes = [
+        Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix",
+        Path(sys.prefix),
+        Path("/opt/openrobots"),
+    ]
+    dirs += [p / "share" / "example-robot-data" / "robots" for p in prefixes]
+    return dirs
+
+
+def resolve_urdf(path: str, base_dir: Path) -> Path:
+    """The file of a URDF path: ``package://<package>/<file>`` (see :func:`robot_model_dirs`),
+    absolute, or relative to ``base_dir``."""
+    if not path.startswith("package://"):
+        p = Path(path)
+        return p if p.is_absolute() else base_dir / p
+    relative = path.removeprefix("package://")
+    for d in robot_model_dirs():
+        if (d / relative).is_file():
+            return d / relative
+    searched = [str(d) for d in robot_model_dirs() if d.is_dir()] or "no robot folder"
+    raise FileNotFoundError(
+        f"URDF '{path}' not found in {searched}; "
+        "install the robot models with pip install 'coopmpc[robots]' (example-robot-data) or add "
+        "the package's parent folder to ROS_PACKAGE_PATH"
+    )
+
+
+def urdf_links(path: str | Path) -> dict[str, Link]:
+    """Every link of a URDF with its mass, centre of mass and inertia (rotated into the link frame)."""
     tree = ET.parse(path).getroot()
     links: dict[str, Link] = {}
     for el in tree.findall("link"):
@@ -288,6 +353,18 @@ def urdf_joints(path: str | Path, root_link: str, tip_link: str) -> list[Joint]:
         R = np.array(rpy_to_rotation(ca.DM(rpy)))
         mass = float(inertial.find("mass").get("value"))
         links[el.get("name")] = Link(el.get("name"), mass, xyz, tuple(map(tuple, R @ I @ R.T)))
+    return links
+
+
+def urdf_joints(path: str | Path, root_link: str, tip_link: str) -> list[Joint]:
+    """Joints of the URDF chain from ``root_link`` to ``tip_link``, with masses and inertias.
+
+    Inertias are rotated into the link frame; fixed joints are kept (they carry
+    transforms and masses); ``continuous`` joints become unbounded revolute joints.
+    The root link's own inertia is not part of the chain (see :func:`urdf_links`).
+    """
+    tree = ET.parse(path).getroot()
+    links = urdf_links(path)
     by_child = {el.find("child").get("link"): el for el in tree.findall("joint")}
     path_joints = []
     link = tip_link

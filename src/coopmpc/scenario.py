@@ -28,7 +28,7 @@ from pydantic import (
 
 from coopmpc.geometry import ellipsoid_shape, euler_to_rotation
 from coopmpc.object import Body, RigidObject
-from coopmpc.robots import Chain, Joint, Link, base_joints, urdf_joints
+from coopmpc.robots import Chain, Joint, Link, base_joints, resolve_urdf, urdf_joints, urdf_links
 from coopmpc.system import Agent, Grasp, System, selection_matrix
 
 if TYPE_CHECKING:
@@ -139,10 +139,14 @@ class ArmSpec(Strict):
 
 
 class BaseSpec(Strict):
-    """The moving base: its coordinates (subset of x, y, z, phi, theta, psi) and body."""
+    """The moving base: its coordinates (subset of x, y, z, phi, theta, psi) and body.
+
+    With a URDF arm, ``mass: null`` takes the base's mass, centre of mass and inertia
+    from the URDF's root link.
+    """
 
     dofs: list[Literal["x", "y", "z", "phi", "theta", "psi"]]
-    mass: float = Field(gt=0)
+    mass: float | None = Field(gt=0)
     inertia: SpdInertia = (1.0, 1.0, 1.0)
     mount: Origin = Origin()
 
@@ -199,7 +203,20 @@ class AgentSpec(Strict):
     q0: list[float]
     q_des: list[float]
     bounds: Bounds
-    det_min: float = Field(gt=0, description="epsilon of |det(J^T J)| >= epsilon")
+    det_min: float = Field(gt=0, description="epsilon of |det(J J^T)| >= epsilon")
+    resolution: Literal["inertia"] | list[float] = Field(
+        "inertia",
+        description="redundancy resolution of an agent with more joints than task coordinates: "
+        "'inertia' (the paper's dynamically consistent inverse) or one positive weight per joint "
+        "(joints with smaller weights move more)",
+    )
+
+    @field_validator("resolution")
+    @classmethod
+    def _positive_weights(cls, v: Any) -> Any:
+        if v != "inertia" and min(v) <= 0:
+            raise ValueError(f"resolution weights must be positive, got {v}")
+        return v
 
 
 class ObjectSpec(Strict):
@@ -298,12 +315,14 @@ class Scenario(Strict):
                 else None
             )
             where = f"agents[{i}] ({a.name})"
-            if n is not None and n != m:
+            if n is not None and n < m:
                 raise ValueError(
-                    f"{where}: {n} joint coordinates but {m} task coordinates; the model needs a square "
-                    "agent Jacobian"
+                    f"{where}: {n} joint coordinates but {m} task coordinates; an agent needs at least as "
+                    "many joints as task coordinates"
                 )
             nq = n if n is not None else len(a.q0)
+            if a.resolution != "inertia" and len(a.resolution) != nq:
+                raise ValueError(f"{where}.resolution has {len(a.resolution)} weights; it needs {nq}")
             for key in ("q0", "q_des"):
                 if len(getattr(a, key)) != nq:
                     raise ValueError(f"{where}.{key} has {len(getattr(a, key))} entries; it needs {nq}")
@@ -350,19 +369,27 @@ class Scenario(Strict):
 
 
 def _agent(spec: AgentSpec, gravity: Vec3, base_dir: Path) -> Agent:
-    base_link = Link(
-        "base", spec.base.mass, (0.0, 0.0, 0.0), tuple(map(tuple, _spd(spec.base.inertia, "inertia")))
-    )
+    urdf = resolve_urdf(spec.arm.urdf, base_dir) if spec.arm.urdf is not None else None
+    if spec.base.mass is not None:
+        base_link = Link(
+            "base", spec.base.mass, (0.0, 0.0, 0.0), tuple(map(tuple, _spd(spec.base.inertia, "inertia")))
+        )
+    elif urdf is not None:
+        root = urdf_links(urdf).get(spec.arm.root)
+        if root is None:
+            raise ScenarioError(f"agent '{spec.name}' arm.root '{spec.arm.root}' is not a link of {urdf}")
+        base_link = Link("base", root.mass, root.com, root.inertia)
+    else:
+        raise ScenarioError(f"agent '{spec.name}' base.mass is null: that needs a URDF arm (arm.urdf)")
     joints = base_joints(list(spec.base.dofs), base_link)
     joints.append(
         Joint("mount", "fixed", Link("mount"), origin_xyz=spec.base.mount.xyz, origin_rpy=spec.base.mount.rpy)
     )
-    if spec.arm.joints is not None:
+    if urdf is None:
         for j in spec.arm.joints:
             joints.append(Joint(j.name, j.type, j.link.link(j.name), j.axis, j.origin.xyz, j.origin.rpy))
     else:
-        path = Path(spec.arm.urdf)
-        joints += urdf_joints(path if path.is_absolute() else base_dir / path, spec.arm.root, spec.arm.tip)
+        joints += urdf_joints(urdf, spec.arm.root, spec.arm.tip)
     chain = Chain(tuple(joints), spec.arm.tool.xyz, spec.arm.tool.rpy, gravity)
     frame = spec.body.frame
     if frame not in chain.frame_names():
@@ -370,7 +397,10 @@ def _agent(spec: AgentSpec, gravity: Vec3, base_dir: Path) -> Agent:
             f"agent '{spec.name}' body.frame '{frame}' is not a frame of the agent; "
             f"choose one of {chain.frame_names()}"
         )
-    return Agent(spec.name, chain, Body(frame, spec.body.center, tuple(map(tuple, spec.body.shape))))
+    resolution = spec.resolution if spec.resolution == "inertia" else tuple(spec.resolution)
+    return Agent(
+        spec.name, chain, Body(frame, spec.body.center, tuple(map(tuple, spec.body.shape))), resolution
+    )
 
 
 def build_system(scenario: Scenario, base_dir: Path | None = None) -> System:

@@ -37,6 +37,7 @@ from coopmpc.robots import (
     geometric_jacobian,
     joint_space_dynamics,
     potential_energy,
+    resolved_rates,
     task_space_dynamics,
     time_derivative,
 )
@@ -47,11 +48,22 @@ VELOCITY_COORDS = ("vx", "vy", "vz", "wx", "wy", "wz")
 
 @dataclass(frozen=True)
 class Agent:
-    """One robotic agent: its kinematic chain and bounding ellipsoid A_i(q_i)."""
+    """One robotic agent: its kinematic chain and bounding ellipsoid A_i(q_i).
+
+    ``resolution`` resolves the redundancy of an agent with more joints than task
+    coordinates (ignored for a square Jacobian): ``"inertia"`` for the paper's
+    dynamically consistent inverse (W = B_i), or joint weights (diagonal W: joints
+    with smaller weights move more), see :func:`robots.resolved_rates`.
+    """
 
     name: str
     chain: Chain
     body: Body
+    resolution: str | tuple[float, ...] = "inertia"
+
+    def resolution_weight(self, B: ca.SX) -> ca.SX | np.ndarray:
+        """W of the redundancy resolution, given the joint-space inertia B_i."""
+        return B if self.resolution == "inertia" else np.diag(np.asarray(self.resolution, float))
 
 
 @dataclass(frozen=True)
@@ -120,10 +132,15 @@ class System:
         self.n_agents = len(agents)
         self.nq_agent = [a.chain.nq for a in agents]
         for a in agents:
-            if a.chain.nq != m:
+            if a.chain.nq < m:
                 raise ValueError(
                     f"agent '{a.name}' has {a.chain.nq} joint coordinates but the object has {m} task "
-                    f"coordinates {list(self.task)}: the paper's model needs a square agent Jacobian"
+                    f"coordinates {list(self.task)}: an agent needs at least as many joints as task "
+                    "coordinates to follow the object"
+                )
+            if a.resolution != "inertia" and len(a.resolution) != a.chain.nq:
+                raise ValueError(
+                    f"agent '{a.name}' has {len(a.resolution)} resolution weights for {a.chain.nq} joints"
                 )
         self.nq = sum(self.nq_agent)
         self.nx = 2 * m + self.nq
@@ -197,7 +214,7 @@ class System:
             J = S @ geometric_jacobian(fr, fr.p, agent.chain.nq)
             J_dot = time_derivative(J, qi, dqi)
             B, N, g_q = joint_space_dynamics(agent.chain, qi, dqi)
-            M, C, g = task_space_dynamics(J, J_dot, B, N, g_q)
+            M, C, g = task_space_dynamics(J, B, N, g_q, qi, dqi, agent.resolution_weight(B))
             grasp = self.grasps[i]
             p_O_from_E = -fr.R @ ca.DM(grasp.rotation.T @ np.array(grasp.xyz))
             J_O = S @ object_to_agent_jacobian(p_O_from_E) @ S.T
@@ -218,12 +235,13 @@ class System:
         residuals, bodies_c, bodies_P, bodies_Q, manip = [], [], [], [], []
         for i, agent in enumerate(self.agents):
             qi = q[self.q_slices[i]]
-            J, _, _, _, _, _, _, _, J_O, _, p_E, R_E = self.agent_terms[i](qi, ca.DM.zeros(agent.chain.nq))
-            dqi = ca.solve(J, J_O @ v_O)  # f_3: qdot_i = J_i^-1 J_{O_i} v_O
+            J, _, B, _, _, _, _, _, J_O, _, p_E, R_E = self.agent_terms[i](qi, ca.DM.zeros(agent.chain.nq))
+            # f_3: qdot_i = H_i v_O, H_i = J_i^W J_{O_i} (J_i^-1 J_{O_i} for a square J_i)
+            H = resolved_rates(J, J_O, agent.resolution_weight(B))
+            dqi = H @ v_O
             J, J_dot, B, N, g_q, M, C, g, J_O, J_O_dot, p_E, R_E = self.agent_terms[i](qi, dqi)
-            # The same coupled terms through H_i = J_i^-1 J_{O_i} (qdot_i = H_i v_O): since
-            # G^T M_bar G = sum H_i^T B_i H_i etc., f_2 needs no task-space inverses.
-            H = ca.solve(J, J_O)
+            # The coupled terms through H_i: since G^T M_bar G = sum H_i^T B_i H_i etc.,
+            # f_2 needs no task-space inverses.
             M_eff += H.T @ B @ H
             c_eff += H.T @ (B @ ca.jtimes(H @ v_O, qi, dqi) + N @ dqi)
             g_eff += H.T @ g_q
@@ -250,7 +268,7 @@ class System:
             bodies_c.append(c)
             bodies_P.append(P)
             bodies_Q.append(fb.R @ ca.DM(np.linalg.inv(agent.body.shape)) @ fb.R.T)
-            manip.append(ca.det(J.T @ J))
+            manip.append(ca.det(J @ J.T))
         c, P = object_ellipsoid(self.object, p_O, eta_O)
         bodies_c.append(c)
         bodies_P.append(P)
@@ -287,7 +305,7 @@ class System:
             ["center", "shape", "shape_inv"],
         )
         self.body_expr = (bodies_c, bodies_Q)
-        self.manipulability = ca.Function("manipulability", [q], [ca.vertcat(*manip)], ["q"], ["det_JtJ"])
+        self.manipulability = ca.Function("manipulability", [q], [ca.vertcat(*manip)], ["q"], ["det_JJt"])
         self._ik = []
         for i, agent in enumerate(self.agents):
             qi = ca.SX.sym("q", agent.chain.nq)

@@ -37,7 +37,7 @@ class Metrics:
     converged: bool
     time_to_converge: float | None
     min_clearance: dict[str, float]
-    min_det_JtJ: dict[str, float]
+    min_det_JJt: dict[str, float]
     max_abs_u: float
     u_bound_violations: int
     max_abs_qdot: dict[str, float]
@@ -156,7 +156,7 @@ def compute_metrics(result: Result, scenario: Scenario | None = None) -> Metrics
         converged=converged,
         time_to_converge=t_conv,
         min_clearance={k: float(v.min()) for k, v in clear.items()},
-        min_det_JtJ={a.name: float(det[:, i].min()) for i, a in enumerate(scenario.agents)} if K else {},
+        min_det_JJt={a.name: float(det[:, i].min()) for i, a in enumerate(scenario.agents)} if K else {},
         max_abs_u=float(np.abs(u).max()) if len(u) else 0.0,
         u_bound_violations=(int(np.sum(np.abs(u) > u_max + 1e-9)) if len(u) else 0) + torque_violations,
         max_abs_qdot={n: float(np.abs(qdot[:, k]).max()) for k, n in enumerate(names_q)} if K else {},
@@ -182,7 +182,7 @@ def format_metrics(m: Metrics) -> str:
         ("converged (1 cm, 0.01 rad)", f"yes, at t = {m.time_to_converge:.1f} s" if m.converged else "NO"),
     ]
     rows += [(f"min clearance {k}", f"{v:.4g} m") for k, v in m.min_clearance.items()]
-    rows += [(f"min det(J^T J) {k}", f"{v:.4g}") for k, v in m.min_det_JtJ.items()]
+    rows += [(f"min det(J J^T) {k}", f"{v:.4g}") for k, v in m.min_det_JJt.items()]
     rows += [
         ("max |u|", f"{m.max_abs_u:.4g} ({m.u_bound_violations} samples beyond the bound)"),
         (

@@ -11,7 +11,7 @@ notes: >
   needs |u_ij| <= 3.5, about a third of the bound |u_ij| <= 10 (at most half, leaving
   room to accelerate); with 1 kg links and a 1 kg object holding alone would need
   more than twice the bound. epsilon = 0.05 rad
-  for the joint bounds, det(J^T J) >= 1e-3 (sin^2 a1 >= 1e-3, a1 >= 0.032 rad), joint
+  for the joint bounds, det(J J^T) >= 1e-3 (sin^2 a1 >= 1e-3, a1 >= 0.032 rad), joint
   speeds 1 m/s (bases) and 1 rad/s (arms). Bounding ellipsoids: each agent's is fixed
   to its base, centred 0.8 m towards its arm and 0.6 m up, semi-axes 0.4 (x), 1.3 (y),
   1.0 (z) m: it holds the base, the arm in its working range and the end-effector;
