@@ -144,7 +144,7 @@ def state_constraints(scenario: Scenario, system: System) -> ConstraintSet:
     for k, name in enumerate(names_q):
         if np.isfinite(q_lo[k]) or np.isfinite(q_hi[k]):
             add(q[k], q_lo[k], q_hi[k], f"{name} joint bound", "joint")
-    qdot_max = np.concatenate([a.bounds.qdot_max for a in scenario.agents])
+    qdot_max = scenario.qdot_max()
     for k, name in enumerate(names_q):
         add(qdot[k], -qdot_max[k], qdot_max[k], f"{name} speed bound", "velocity")
     fn = ca.Function("state_constraints", [x], [ca.vertcat(*exprs)], ["x"], ["g"])

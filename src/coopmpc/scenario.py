@@ -183,12 +183,18 @@ class ObstacleSpec(EllipsoidSpec):
     name: str
 
 
-class Bounds(Strict):
-    """Joint bounds (None: unbounded), joint speed bounds and the input bound of one agent."""
+FromUrdf = Literal["urdf"]
 
-    q_lower: list[float | None]
-    q_upper: list[float | None]
-    qdot_max: list[float]
+
+class Bounds(Strict):
+    """Joint bounds (None: unbounded), joint speed bounds and the input bound of one agent.
+
+    An entry ``urdf`` takes the joint's limit from the URDF of a URDF arm.
+    """
+
+    q_lower: list[float | None | FromUrdf]
+    q_upper: list[float | None | FromUrdf]
+    qdot_max: list[float | FromUrdf]
     u_max: list[float]
 
 
@@ -361,11 +367,29 @@ class Scenario(Strict):
         q = np.concatenate([a.q_des for a in self.agents])
         return self.system.state(self.object_pose_des, np.zeros(len(self.task)), q)
 
+    def _bound(self, key: str, attribute: str, missing: float) -> np.ndarray:
+        """Stacked bounds ``key`` of every agent, ``urdf`` entries read from the joints' ``attribute``."""
+        out = []
+        for spec, agent in zip(self.agents, self.system.agents, strict=True):
+            for k, v in enumerate(getattr(spec.bounds, key)):
+                if v == "urdf":
+                    joint = agent.chain.moving[k]
+                    v = getattr(joint, attribute)
+                    if v is None:
+                        raise ScenarioError(
+                            f"agent '{spec.name}' bounds.{key}[{k}] is 'urdf' but joint '{joint.name}' has "
+                            "no such limit in a URDF: give a number"
+                        )
+                out.append(missing if v is None else float(v))
+        return np.array(out)
+
     def q_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Stacked joint bounds (inf where unbounded)."""
-        lo = [-np.inf if v is None else v for a in self.agents for v in a.bounds.q_lower]
-        hi = [np.inf if v is None else v for a in self.agents for v in a.bounds.q_upper]
-        return np.array(lo), np.array(hi)
+        return self._bound("q_lower", "lower", -np.inf), self._bound("q_upper", "upper", np.inf)
+
+    def qdot_max(self) -> np.ndarray:
+        """Stacked joint speed bounds."""
+        return self._bound("qdot_max", "velocity", np.inf)
 
 
 def _agent(spec: AgentSpec, gravity: Vec3, base_dir: Path) -> Agent:
