@@ -23,6 +23,7 @@ from coopmpc.solvers import compile_by_default
 
 COLUMNS = (
     ("scenario", "{}"),
+    ("collision", "{}"),
     ("solver", "{}"),
     ("median ms", "{:.1f}"),
     ("p95 ms", "{:.1f}"),
@@ -38,40 +39,68 @@ COLUMNS = (
 )
 
 
+def with_controller(scenario: Scenario, **settings: object) -> Scenario:
+    """The scenario with some controller settings replaced (validated again)."""
+    data = scenario.model_dump()
+    data["controller"].update(settings)
+    return parse_scenario(data, f"{scenario.name} with {settings}")
+
+
 def run_benchmark(
-    scenarios: list[str], solvers: list[str], duration: float | None = None, out_dir: Path | None = None
+    scenarios: list[str],
+    solvers: list[str],
+    duration: float | None = None,
+    out_dir: Path | None = None,
+    collisions: list[str] | None = None,
 ) -> list[dict]:
-    """Run every (scenario, solver) pair; returns one row of measurements per pair."""
+    """Run every (scenario, collision formulation, solver); one row of measurements each.
+
+    ``collisions`` (``exact``, ``conservative``) overrides the scenarios' own
+    ``controller.collision``; ``None`` keeps it.
+    """
     rows = []
     for name in scenarios:
-        sc = load_scenario(name)
-        for solver in solvers:
-            out = out_dir / f"{name}-{solver}" if out_dir else None
-            result = simulate(sc, solver=solver, duration=duration, out_dir=out)
-            m = compute_metrics(result, sc)
-            sim_time = len(result.t_sample) * sc.controller.h
-            loop_wall = result.meta["wall_time"] - result.meta["build_time"]
-            rows.append(
-                {
-                    "scenario": name,
-                    "solver": solver,
-                    "median ms": 1e3 * m.solve_time_median,
-                    "p95 ms": 1e3 * m.solve_time_p95,
-                    "max ms": 1e3 * m.solve_time_max,
-                    "loop wall s": loop_wall,
-                    "real-time x": sim_time / loop_wall,
-                    "iters": float(np.mean(result.iterations)),
-                    "fallbacks": m.fallbacks,
-                    "final err m": m.final_position_error,
-                    "min clear m": min(m.min_clearance.values()) if m.min_clearance else float("nan"),
-                    "ok": "yes" if m.ok else "NO",
-                    "build s": result.meta["build_time"],
-                }
-            )
+        loaded = load_scenario(name)
+        variants = [loaded] if not collisions else [with_controller(loaded, collision=c) for c in collisions]
+        for sc in variants:
+            collision = sc.controller.collision
+            for solver in solvers:
+                out = out_dir / f"{name}-{collision}-{solver}" if out_dir else None
+                rows.append(_measure(sc, name, solver, duration, out))
     for row in rows:
-        ref = [r for r in rows if r["scenario"] == row["scenario"] and r["solver"] == "ipopt"]
+        ref = [
+            r
+            for r in rows
+            if r["scenario"] == row["scenario"]
+            and r["collision"] == row["collision"]
+            and r["solver"] == "ipopt"
+        ]
         row["speed-up"] = f"{ref[0]['median ms'] / row['median ms']:.1f}x" if ref else "-"
     return rows
+
+
+def _measure(sc: Scenario, name: str, solver: str, duration: float | None, out: Path | None) -> dict:
+    """One closed loop and its row of the table."""
+    result = simulate(sc, solver=solver, duration=duration, out_dir=out)
+    m = compute_metrics(result, sc)
+    sim_time = len(result.t_sample) * sc.controller.h
+    loop_wall = result.meta["wall_time"] - result.meta["build_time"]
+    return {
+        "scenario": name,
+        "collision": sc.controller.collision,
+        "solver": solver,
+        "median ms": 1e3 * m.solve_time_median,
+        "p95 ms": 1e3 * m.solve_time_p95,
+        "max ms": 1e3 * m.solve_time_max,
+        "loop wall s": loop_wall,
+        "real-time x": sim_time / loop_wall,
+        "iters": float(np.mean(result.iterations)),
+        "fallbacks": m.fallbacks,
+        "final err m": m.final_position_error,
+        "min clear m": min(m.min_clearance.values()) if m.min_clearance else float("nan"),
+        "ok": "yes" if m.ok else "NO",
+        "build s": result.meta["build_time"],
+    }
 
 
 def format_table(rows: list[dict]) -> str:
@@ -88,6 +117,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The benchmark's command-line arguments (shared by ``coopmpc bench`` and benchmarks/run.py)."""
     parser.add_argument("scenarios", nargs="*", default=["paper-1", "paper-2"])
     parser.add_argument("--solvers", nargs="+", default=["ipopt"])
+    parser.add_argument(
+        "--collision",
+        nargs="+",
+        choices=["exact", "conservative"],
+        help="collision formulations to compare (default: each scenario's own)",
+    )
     parser.add_argument("--duration", type=float, help="simulated time [s] (default: each scenario's)")
     parser.add_argument("--out", type=Path, help="keep each run's result in this folder")
     parser.add_argument("--json", type=Path, help="also write the rows as JSON")
@@ -112,7 +147,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         if args.json:
             args.json.write_text(json.dumps(rows, indent=2))
         return 0
-    rows = run_benchmark(args.scenarios, args.solvers, args.duration, args.out)
+    rows = run_benchmark(args.scenarios, args.solvers, args.duration, args.out, args.collision)
     print(format_table(rows))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))

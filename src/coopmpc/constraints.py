@@ -4,23 +4,31 @@ One :class:`ConstraintSet` serves the optimal control problem (at every shooting
 node), the scenario validation (initial and desired states) and the audit of a
 result (at every recorded point).
 
-Collision avoidance uses a smooth conservative condition. Two ellipsoids
-``E(c_a, Q_a)`` and ``E(c_b, Q_b)`` (``Q = P^-1``) are disjoint if the centre
-difference lies outside an ellipsoid containing the Minkowski sum
-``E_a + (-E_b)``; the classical outer bound is
-``Q_ab = (1 + 1/p) Q_a + (1 + p) Q_b`` for any ``p > 0``, here
-``p = sqrt(tr Q_a / tr Q_b)`` (rotation invariant, so constant). The constraint is
-``(c_a - c_b)^T Q_ab^-1 (c_a - c_b) >= 1``: exact for two spheres and for two
-aligned ellipsoids of the same shape, conservative otherwise.
+Collision avoidance between ellipsoids ``E(c_a, Q_a)`` and ``E(c_b, Q_b)``
+(``Q = P^-1``) has two formulations (``controller.collision``), both rows
+``h = F - 1 >= 0`` with a Perram-Wertheim contact function F
+(:func:`geometry.contact_function`):
+
+- ``exact`` (default): ``F*``, the contact function at its maximiser over lambda,
+  solved inside the expression (:func:`geometry.contact_function_maximum`).
+  ``h >= 0`` if and only if the ellipsoids do not overlap; ``h = mu^2 - 1`` where mu
+  is the factor by which both must grow about their centres to touch.
+- ``conservative``: F at the fixed ``lambda = p / (1 + p)``, ``p = sqrt(tr Q_a / tr Q_b)``
+  (rotation invariant, so constant), which is the classical outer bound of the
+  Minkowski sum ``E_a + (-E_b)`` by ``Q_ab = (1 + 1/p) Q_a + (1 + p) Q_b``:
+  ``h = d^T Q_ab^-1 d - 1``, exact for spheres and aligned ellipsoids of the same
+  shape, conservative otherwise, and cheaper.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import casadi as ca
 import numpy as np
+
+from coopmpc.geometry import contact_function_maximum
 
 if TYPE_CHECKING:
     from coopmpc.scenario import Scenario
@@ -28,6 +36,7 @@ if TYPE_CHECKING:
 
 
 COLLISION_KINDS = ("agent-obstacle", "object-obstacle", "agent-agent")
+CollisionMethod = Literal["exact", "conservative"]
 
 
 def minkowski_outer_shape(Q_a: ca.SX, Q_b: ca.SX, ratio: float) -> ca.SX:
@@ -35,9 +44,13 @@ def minkowski_outer_shape(Q_a: ca.SX, Q_b: ca.SX, ratio: float) -> ca.SX:
     return (1 + 1 / ratio) * Q_a + (1 + ratio) * Q_b
 
 
-def ellipsoid_separation(c_a: ca.SX, Q_a: ca.SX, c_b: ca.SX, Q_b: ca.SX, ratio: float) -> ca.SX:
-    """Conservative separation: >= 0 implies the two ellipsoids are disjoint (see module doc)."""
+def ellipsoid_separation(
+    c_a: ca.SX, Q_a: ca.SX, c_b: ca.SX, Q_b: ca.SX, ratio: float, method: CollisionMethod = "exact"
+) -> ca.SX:
+    """h with h >= 0 iff (exact) or only if (conservative) the ellipsoids are disjoint (module doc)."""
     d = c_a - c_b
+    if method == "exact":
+        return contact_function_maximum(d, Q_a, Q_b)[0] - 1
     return ca.dot(d, ca.solve(minkowski_outer_shape(Q_a, Q_b, ratio), d)) - 1
 
 
@@ -111,22 +124,17 @@ def state_constraints(scenario: Scenario, system: System) -> ConstraintSet:
 
     Q_body_local = [np.linalg.inv(a.body.shape) for a in system.agents]
     Q_body_local.append(np.linalg.inv(system.object.body.shape))
+    method = scenario.controller.collision
     for pair in collision_pairs(scenario):
         kind, a, b, z = pair
         if z is not None:
             obs = scenario.obstacles[z]
             Q_z = np.linalg.inv(obs.shape)
-            g = ellipsoid_separation(
-                centers[a], shapes_inv[a], ca.DM(obs.center), ca.DM(Q_z), trace_ratio(Q_body_local[a], Q_z)
-            )
+            ratio = trace_ratio(Q_body_local[a], Q_z)
+            g = ellipsoid_separation(centers[a], shapes_inv[a], ca.DM(obs.center), ca.DM(Q_z), ratio, method)
         else:
-            g = ellipsoid_separation(
-                centers[a],
-                shapes_inv[a],
-                centers[b],
-                shapes_inv[b],
-                trace_ratio(Q_body_local[a], Q_body_local[b]),
-            )
+            ratio = trace_ratio(Q_body_local[a], Q_body_local[b])
+            g = ellipsoid_separation(centers[a], shapes_inv[a], centers[b], shapes_inv[b], ratio, method)
         add(g, 0.0, np.inf, f"clearance {pair_name(scenario, pair)}", kind)
     theta_max = scenario.theta_max
     if "theta" in scenario.task:

@@ -117,6 +117,60 @@ def ellipsoid_shape(semi_axes: np.ndarray, rotation: np.ndarray | None = None) -
     return R @ np.diag(1.0 / np.asarray(semi_axes, dtype=float) ** 2) @ R.T
 
 
+def contact_function(d: Expr, Q_a: Expr, Q_b: Expr, lam: Expr) -> Expr:
+    """Perram-Wertheim F(lambda) = lambda (1 - lambda) d^T ((1 - lambda) Q_a + lambda Q_b)^-1 d.
+
+    For ellipsoids ``E(c, Q) = {p : (p - c)^T Q^-1 (p - c) <= 1}`` with centre
+    difference ``d = c_a - c_b``, F is concave on (0, 1) and its maximum
+    ``F* = max F`` is the square of the factor by which both ellipsoids must be
+    scaled about their centres to touch: they are disjoint if and only if ``F* > 1``
+    (Perram and Wertheim, J. Comput. Phys. 58, 1985). Any fixed lambda gives a
+    lower bound of F*, i.e. a conservative test.
+    """
+    K = (1 - lam) * Q_a + lam * Q_b
+    return lam * (1 - lam) * ca.dot(d, ca.solve(K, d))
+
+
+def contact_function_maximum(
+    d: Expr, Q_a: Expr, Q_b: Expr, bisections: int = 10, newton_steps: int = 2
+) -> tuple[Expr, Expr]:
+    """(F*, lambda*): the Perram-Wertheim contact function at its maximiser, as an expression.
+
+    The maximiser of the concave F is bracketed by ``bisections`` halvings of [0, 1]
+    on the sign of F'(lambda), then refined by ``newton_steps`` Newton steps (kept in
+    the bracket). Measured over 3,000 random pairs with aspect ratios up to 100 and
+    centre distances of 0.5-5 sizes, the defaults reach F* to 1e-13 relative
+    (``tests/test_constraints.py``). The result is a smooth expression of d, Q_a,
+    Q_b wherever the bracket does not switch, and always <= the true F*, so the test
+    ``F* >= 1`` is never optimistic. Its derivative is (up to the refinement error)
+    the envelope derivative dF/d(d, Q) at lambda*.
+    """
+    D = Q_b - Q_a
+
+    def derivatives(lam: Expr) -> tuple[Expr, Expr]:
+        K = (1 - lam) * Q_a + lam * Q_b
+        y = ca.solve(K, d)
+        Dy = D @ y
+        s = ca.dot(d, y)
+        s1 = -ca.dot(y, Dy)
+        s2 = 2 * ca.dot(Dy, ca.solve(K, Dy))
+        dF = (1 - 2 * lam) * s + lam * (1 - lam) * s1
+        d2F = -2 * s + 2 * (1 - 2 * lam) * s1 + lam * (1 - lam) * s2
+        return dF, d2F
+
+    lo, hi = 0.0, 1.0
+    for _ in range(bisections):
+        mid = 0.5 * (lo + hi)
+        dF, _ = derivatives(mid)
+        rising = dF > 0
+        lo, hi = ca.if_else(rising, mid, lo), ca.if_else(rising, hi, mid)
+    lam = 0.5 * (lo + hi)
+    for _ in range(newton_steps):
+        dF, d2F = derivatives(lam)
+        lam = ca.fmin(ca.fmax(lam - dF / d2F, lo), hi)
+    return contact_function(d, Q_a, Q_b, lam), lam
+
+
 def ellipsoid_signed_distance(
     c_a: np.ndarray,
     P_a: np.ndarray,

@@ -192,6 +192,18 @@ def joint_space_dynamics(chain: Chain, q: ca.SX, qdot: ca.SX) -> tuple[ca.SX, ca
     return B, N, g_q
 
 
+def coriolis_vector(B: ca.SX, q: ca.SX, qdot: ca.SX) -> ca.SX:
+    """N(q, qdot) qdot from B alone: ``B_dot qdot - d/dq (1/2 qdot^T B qdot)`` (Lagrange).
+
+    One directional derivative and one gradient instead of the n^3 Christoffel symbols
+    of :func:`joint_space_dynamics`, so it stays cheap for long chains. ``qdot`` may be
+    any expression (it is held fixed in the partial derivative).
+    """
+    v = ca.SX.sym("v", q.shape[0])
+    expr = ca.jtimes(B @ v, q, v) - ca.gradient(0.5 * ca.dot(v, B @ v), q)
+    return ca.substitute(expr, v, qdot)
+
+
 def potential_energy(chain: Chain, q: ca.SX) -> ca.SX:
     """Gravitational potential energy of the chain's links, - sum m gravity^T c."""
     frames = forward_kinematics(chain, q)

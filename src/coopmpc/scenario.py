@@ -263,6 +263,11 @@ class ControllerSpec(Strict):
         lt=0.5,
         description="the OCP tightens every state bound by backoff * |bound| (backoff for a zero bound)",
     )
+    collision: Literal["exact", "conservative"] = Field(
+        "exact",
+        description="collision rows: exact (Perram-Wertheim contact function at its maximiser) or "
+        "conservative (the Minkowski outer bound, cheaper)",
+    )
     collision_decay: float | None = Field(
         None, gt=0, le=1, description="gamma of the barrier h(x_{k+1}) >= (1 - gamma) h(x_k); null: h >= 0"
     )

@@ -33,6 +33,7 @@ from coopmpc.object import (
 )
 from coopmpc.robots import (
     Chain,
+    coriolis_vector,
     forward_kinematics,
     geometric_jacobian,
     joint_space_dynamics,
@@ -243,7 +244,7 @@ class System:
             # The coupled terms through H_i: since G^T M_bar G = sum H_i^T B_i H_i etc.,
             # f_2 needs no task-space inverses.
             M_eff += H.T @ B @ H
-            c_eff += H.T @ (B @ ca.jtimes(H @ v_O, qi, dqi) + N @ dqi)
+            c_eff += H.T @ (B @ ca.jtimes(H @ v_O, qi, dqi) + coriolis_vector(B, qi, dqi))
             g_eff += H.T @ g_q
             Gt_u += J_O.T @ u[i * m : (i + 1) * m]
             Gs.append(J_O)
