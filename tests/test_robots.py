@@ -26,6 +26,7 @@ from coopmpc.robots import (
     base_joints,
     forward_kinematics,
     geometric_jacobian,
+    inverse_dynamics,
     joint_space_dynamics,
     potential_energy,
     resolve_urdf,
@@ -101,6 +102,8 @@ class Model:
             self.links[joint.child.name] = ca.Function(
                 f"link{k}", [q], [c, fr.R, geometric_jacobian(fr, c, n)]
             )
+        ddq = ca.SX.sym("ddq", n)
+        self.rnea = ca.Function("rnea", [q, dq, ddq], [inverse_dynamics(chain, q, dq, ddq)])
         self.dyn = ca.Function(
             "dyn",
             [q, dq],
@@ -239,6 +242,16 @@ def test_coriolis_and_gravity_are_the_lagrangian_terms(model, rng):
         )
         np.testing.assert_allclose(Nqd, lagrange, atol=1e-12)
         np.testing.assert_allclose(g, dU, atol=1e-12)
+
+
+def test_newton_euler_inverse_dynamics_is_the_lagrangian_model(model, rng):
+    """inverse_dynamics(q, qdot, qddot) = B qddot + N qdot + g_q (revolute, prismatic, fixed joints)."""
+    for _ in range(5):
+        q, qd, qdd = model.random_q(rng), rng.normal(size=model.n), rng.normal(size=model.n)
+        B, N, g, *_ = (np.array(v) for v in model.dyn(q, qd))
+        tau = np.array(model.rnea(q, qd, qdd)).ravel()
+        scale = max(1.0, np.abs(tau).max())
+        np.testing.assert_allclose(tau, B @ qdd + N @ qd + g.ravel(), atol=1e-10 * scale)
 
 
 def test_translational_inertia_of_the_base_is_the_total_mass(paper_model, random_model, rng):
@@ -450,6 +463,11 @@ def test_against_pinocchio(relative, root, tip, n_joints):
         np.testing.assert_allclose(B, M[np.ix_(idx_red, idx_red)], atol=1e-9)
         np.testing.assert_allclose(g_q.ravel(), g[idx_red], atol=1e-9)
         np.testing.assert_allclose(Nqd.ravel(), coriolis[idx_red], atol=1e-9)
+        qdd = rng.normal(size=n_joints)
+        ar = np.zeros(reduced.nv)
+        ar[idx_red] = qdd
+        tau = pin.rnea(reduced, d_red, qr, vr, ar)[idx_red]
+        np.testing.assert_allclose(np.array(ours.rnea(q, qdot, qdd)).ravel(), tau, atol=1e-9)
 
 
 def test_urdf_joints_rejects_a_tip_not_below_the_root():

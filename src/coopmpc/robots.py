@@ -192,16 +192,58 @@ def joint_space_dynamics(chain: Chain, q: ca.SX, qdot: ca.SX) -> tuple[ca.SX, ca
     return B, N, g_q
 
 
-def coriolis_vector(B: ca.SX, q: ca.SX, qdot: ca.SX) -> ca.SX:
-    """N(q, qdot) qdot from B alone: ``B_dot qdot - d/dq (1/2 qdot^T B qdot)`` (Lagrange).
+def inverse_dynamics(chain: Chain, q: ca.SX, qdot: ca.SX, qddot: ca.SX) -> ca.SX:
+    """tau = B(q) qddot + N(q, qdot) qdot + g_q(q): recursive Newton-Euler, in world axes.
 
-    One directional derivative and one gradient instead of the n^3 Christoffel symbols
-    of :func:`joint_space_dynamics`, so it stays cheap for long chains. ``qdot`` may be
-    any expression (it is held fixed in the partial derivative).
+    Forward pass: angular velocity and acceleration of each link and the linear
+    acceleration of its frame origin, with the world accelerating at ``-gravity``;
+    backward pass: the force and the moment about the frame origin that each link
+    and its descendants need, projected on the joint axes. About 2n vector
+    operations instead of the O(n^3) of B and the Christoffel symbols, so it is the
+    cheap way to the bias terms of long chains.
     """
-    v = ca.SX.sym("v", q.shape[0])
-    expr = ca.jtimes(B @ v, q, v) - ca.gradient(0.5 * ca.dot(v, B @ v), q)
-    return ca.substitute(expr, v, qdot)
+    frames = forward_kinematics(chain, q)
+    w = ca.DM.zeros(3)
+    dw = ca.DM.zeros(3)
+    r = ca.DM.zeros(3)
+    a = -ca.DM(chain.gravity)
+    forward = []  # (joint, axis, k, origin, angular velocity, angular acceleration, com acceleration, com)
+    axes = {}
+    for joint in chain.joints:
+        fr = frames[joint.child.name]
+        r_new = fr.p
+        a = a + ca.cross(dw, r_new - r) + ca.cross(w, ca.cross(w, r_new - r))
+        k = None
+        if joint.kind != "fixed":
+            kind, z, _, k = fr.axes[-1]
+            axes[joint.name] = z
+            if kind == "revolute":
+                dw = dw + z * qddot[k] + ca.cross(w, z) * qdot[k]
+                w = w + z * qdot[k]
+            else:
+                a = a + z * qddot[k] + 2 * ca.cross(w, z) * qdot[k]
+        r = r_new
+        link = joint.child
+        c = fr.p + fr.R @ ca.DM(link.com)
+        a_c = a + ca.cross(dw, c - r) + ca.cross(w, ca.cross(w, c - r))
+        forward.append((joint, k, r, w, dw, a_c, c, fr.R))
+    tau = [None] * chain.nq
+    force = ca.DM.zeros(3)
+    moment = ca.DM.zeros(3)  # about the origin of the previous link frame visited (r_child)
+    r_child = None
+    for joint, k, r, w, dw, a_c, c, R in reversed(forward):
+        link = joint.child
+        if r_child is not None:
+            moment = moment + ca.cross(r_child - r, force)
+        I_world = R @ ca.DM(np.array(link.inertia, dtype=float)) @ R.T
+        f_link = link.mass * a_c
+        moment = moment + I_world @ dw + ca.cross(w, I_world @ w) + ca.cross(c - r, f_link)
+        force = force + f_link
+        r_child = r
+        if k is not None:
+            z = axes[joint.name]
+            tau[k] = ca.dot(z, moment) if joint.kind == "revolute" else ca.dot(z, force)
+    return ca.vertcat(*tau)
 
 
 def potential_energy(chain: Chain, q: ca.SX) -> ca.SX:

@@ -33,9 +33,9 @@ from coopmpc.object import (
 )
 from coopmpc.robots import (
     Chain,
-    coriolis_vector,
     forward_kinematics,
     geometric_jacobian,
+    inverse_dynamics,
     joint_space_dynamics,
     potential_energy,
     resolved_rates,
@@ -232,7 +232,7 @@ class System:
         # coupled terms along the state (qdot_i from f_3)
         Gs, G_dots, Ms, Cs, gs, qdots, p_Es, R_Es = [], [], [], [], [], [], [], []
         energy = 0
-        M_eff, c_eff, g_eff, Gt_u = 0, 0, 0, 0
+        M_eff, bias, Gt_u = 0, 0, 0
         residuals, bodies_c, bodies_P, bodies_Q, manip = [], [], [], [], []
         for i, agent in enumerate(self.agents):
             qi = q[self.q_slices[i]]
@@ -244,8 +244,8 @@ class System:
             # The coupled terms through H_i: since G^T M_bar G = sum H_i^T B_i H_i etc.,
             # f_2 needs no task-space inverses.
             M_eff += H.T @ B @ H
-            c_eff += H.T @ (B @ ca.jtimes(H @ v_O, qi, dqi) + coriolis_vector(B, qi, dqi))
-            g_eff += H.T @ g_q
+            # H^T (B H_dot v_O + N qdot + g_q) by Newton-Euler, with qddot = H_dot v_O
+            bias += H.T @ inverse_dynamics(agent.chain, qi, dqi, ca.jtimes(H @ v_O, qi, dqi))
             Gt_u += J_O.T @ u[i * m : (i + 1) * m]
             Gs.append(J_O)
             G_dots.append(J_O_dot)
@@ -284,7 +284,7 @@ class System:
         g_t = g_O + G.T @ g_bar
         J_Or = S @ object_representation_jacobian(eta_O) @ S.T
         f1 = ca.solve(J_Or, v_O)
-        f2 = ca.solve(M_O + M_eff, Gt_u - C_O @ v_O - c_eff - g_O - g_eff)
+        f2 = ca.solve(M_O + M_eff, Gt_u - C_O @ v_O - g_O - bias)
         f3 = ca.vertcat(*qdots)
         energy += object_energy(self.object, p_O, eta_O, v6)
         self.x_sym, self.u_sym = x, u
