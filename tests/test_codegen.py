@@ -174,6 +174,16 @@ def test_missing_compiler_falls_back(tmp_path: Path, monkeypatch: pytest.MonkeyP
 
 
 @needs_compiler
+def test_source_above_the_size_limit_stays_in_the_vm(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("COOPMPC_COMPILE_MAX_MB", "0.0001")
+    f = make_function()
+    with pytest.warns(CompileWarning, match=r"C source is .* MB, above the limit.*COOPMPC_COMPILE_MAX_MB"):
+        res = compile_function_info(f, cache_dir=tmp_path)
+    assert res.status == "fallback" and res.function is f
+    assert not list(tmp_path.glob("*.so"))
+
+
+@needs_compiler
 def test_failed_compile_falls_back(tmp_path: Path) -> None:
     f = make_function()
     with pytest.warns(CompileWarning, match="failed"):

@@ -34,8 +34,10 @@ with unsupported instructions to an older CPU, and because it enables fused mult
 results in the last bits (about 1e-13 relative to the virtual machine).  Large functions compile noticeably
 faster with ``-O1`` at about the same speed.
 
-If no compiler is found, or generating or compiling fails, a :class:`CompileWarning` is emitted and the
-original ``fn`` is returned, so the caller still runs (in CasADi's virtual machine, just slower).
+If no compiler is found, or generating or compiling fails, or the source is larger than
+``$COOPMPC_COMPILE_MAX_MB`` (default 40 MB: the oracles of large teams of long chains, which would take
+gcc hours), a :class:`CompileWarning` is emitted and the original ``fn`` is returned, so the caller
+still runs (in CasADi's virtual machine, just slower).
 
 Derivatives
 -----------
@@ -182,6 +184,11 @@ def _digest(source: str, command: Sequence[str]) -> str:
     return h.hexdigest()
 
 
+def max_source_megabytes() -> float:
+    """Largest C source compiled (``$COOPMPC_COMPILE_MAX_MB``, default 40 MB); larger ones stay in the VM."""
+    return float(os.environ.get("COOPMPC_COMPILE_MAX_MB", "40"))
+
+
 def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
     try:
@@ -220,6 +227,15 @@ def _compile(
         except RuntimeError:
             pass  # unreadable or foreign file: rebuild it below (os.replace swaps it atomically)
 
+    megabytes = len(source) / 1e6
+    limit = max_source_megabytes()
+    if megabytes > limit:
+        _warn(
+            f"not compiling CasADi function {name!r}: its C source is {megabytes:.0f} MB, above the limit of "
+            f"{limit:g} MB (gcc -O3 needs about half a minute per MB and GBs of memory); CasADi's virtual "
+            "machine evaluates it instead. Set COOPMPC_COMPILE_MAX_MB to compile it anyway"
+        )
+        return CompileResult(fn, "fallback", None, digest)
     c_file = library.with_suffix(".c")
     tmp_lib = folder / f".{library.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
     try:
