@@ -77,5 +77,6 @@ def test_plots_are_written(result, scenario, tmp_path):
         "agent2_inputs.png",
         "clearance.png",
         "paths_top.png",
+        "paths_side.png",
     } <= names
     assert all(p.stat().st_size > 10_000 for p in paths)

@@ -5,7 +5,8 @@
 - ``<agent>_errors.png``: each vehicle's and arm's joint errors q_i - q_i,des;
 - ``<agent>_inputs.png``: each agent's inputs u_i with their bounds;
 - ``clearance.png``: exact clearance of every constrained pair, with the zero line;
-- ``paths_top.png``: a top-down view of the paths, obstacles and bodies.
+- ``paths_top.png``: a top-down view of the paths, obstacles and bodies;
+- ``paths_side.png``: the same seen from the side (x-z), when the task has z.
 """
 
 from __future__ import annotations
@@ -72,12 +73,15 @@ def _wrap(err: np.ndarray, angular: list[bool]) -> np.ndarray:
     return err
 
 
-def _ellipse_xy(center: np.ndarray, shape: np.ndarray, **kw) -> Ellipse:
-    """The top-down shadow of an ellipsoid: its projection onto the x-y plane."""
-    Q = np.linalg.inv(shape)[:2, :2]  # projection of E(c, Q) is E(c_xy, Q_xy)
+VIEWS = {"top": (0, 1), "side": (0, 2)}  # world axes drawn by each view (x-y, x-z)
+
+
+def _ellipse_shadow(center: np.ndarray, shape: np.ndarray, dims: tuple[int, int], **kw) -> Ellipse:
+    """The shadow of an ellipsoid on a coordinate plane: E(c, Q) projects to E(c_dims, Q_dims)."""
+    Q = np.linalg.inv(shape)[np.ix_(dims, dims)]
     w, V = np.linalg.eigh(Q)
     angle = np.degrees(np.arctan2(V[1, 1], V[0, 1]))
-    return Ellipse(center[:2], 2 * np.sqrt(w[1]), 2 * np.sqrt(w[0]), angle=angle, **kw)
+    return Ellipse(center[list(dims)], 2 * np.sqrt(w[1]), 2 * np.sqrt(w[0]), angle=angle, **kw)
 
 
 def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None = None) -> list[Path]:
@@ -200,26 +204,33 @@ def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None =
         paths.append(_save(fig, out / "clearance.png"))
 
     paths.append(plot_paths(result, out / "paths_top.png", scenario))
+    if "z" in scenario.task:
+        paths.append(plot_paths(result, out / "paths_side.png", scenario, view="side"))
     return paths
 
 
-def plot_paths(result: Result, path: str | Path, scenario: Scenario, snapshots: int = 7) -> Path:
-    """Top-down view: object and base paths, obstacles, bodies at a few instants."""
+def plot_paths(
+    result: Result, path: str | Path, scenario: Scenario, snapshots: int = 7, view: str = "top"
+) -> Path:
+    """Top-down (x-y) or side (x-z) view: object and body paths, obstacles, bodies at a few instants."""
     system = scenario.system
-    fig, ax = plt.subplots(figsize=(7.5, 7.5))
+    dims = VIEWS[view]
+    fig, ax = plt.subplots(figsize=(7.5, 7.5) if view == "top" else (9.0, 5.0))
     for z, _obs in enumerate(scenario.obstacles):
         ax.add_patch(
-            _ellipse_xy(
+            _ellipse_shadow(
                 result.obstacle_center[z],
                 result.obstacle_shape[z],
+                dims,
                 color="0.3",
                 alpha=0.5,
                 label="obstacle" if z == 0 else None,
             )
         )
     K = len(result.t)
+    p_O = result.object_pose[:, :3]  # object position (the result holds the full 6-D pose)
     # snapshots evenly spaced along the object's path (not in time: it rests at the goal)
-    step = np.linalg.norm(np.diff(result.object_pose[:, :2], axis=0), axis=1)
+    step = np.linalg.norm(np.diff(p_O, axis=0), axis=1)
     arc = np.concatenate([[0.0], np.cumsum(step)])
     idx = np.unique(np.searchsorted(arc, np.linspace(0, arc[-1], snapshots)).clip(0, K - 1)) if K else []
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -227,9 +238,10 @@ def plot_paths(result: Result, path: str | Path, scenario: Scenario, snapshots: 
         for b in range(system.n_bodies):
             is_obj = b == system.n_agents
             ax.add_patch(
-                _ellipse_xy(
+                _ellipse_shadow(
                     result.body_center[k, b],
                     result.body_shape[k, b],
+                    dims,
                     fill=False,
                     ec="k" if is_obj else colors[b % len(colors)],
                     lw=0.8,
@@ -239,30 +251,27 @@ def plot_paths(result: Result, path: str | Path, scenario: Scenario, snapshots: 
             )
         ax.annotate(
             f"{result.t[k]:.0f} s",
-            result.object_pose[k, :2],
+            p_O[k, list(dims)],
             fontsize=7,
             xytext=(4, 4),
             textcoords="offset points",
         )
-    ax.plot(result.object_pose[:, 0], result.object_pose[:, 1], "k-", lw=2, label="object")
+    ax.plot(p_O[:, dims[0]], p_O[:, dims[1]], "k-", lw=2, label="object")
     for i, agent in enumerate(system.agents):
-        names = agent.chain.joint_names
-        q = result.q[:, system.q_slices[i]]
-        if "base_x" in names and "base_y" in names:
-            ax.plot(
-                q[:, names.index("base_x")],
-                q[:, names.index("base_y")],
-                color=colors[i % len(colors)],
-                label=f"{agent.name} base (bodies dashed)",
-            )
-    goal = scenario.object_pose_des
-    ax.plot(goal[0], goal[1], "g*", ms=14, label="goal")
-    ax.plot(result.object_pose[0, 0], result.object_pose[0, 1], "ko", label="start")
+        c = result.body_center[:, i]
+        ax.plot(
+            c[:, dims[0]], c[:, dims[1]], color=colors[i % len(colors)], label=f"{agent.name} (body dashed)"
+        )
+    goal = (np.asarray(scenario.object_pose_des) @ system.S)[:3]
+    ax.plot(goal[dims[0]], goal[dims[1]], "g*", ms=14, label="goal")
+    ax.plot(p_O[0, dims[0]], p_O[0, dims[1]], "ko", label="start")
     ax.set_aspect("equal")
     ax.autoscale_view()
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title(f"{scenario.name}: top-down view (bodies at {len(idx)} instants)")
+    labels = "xyz"
+    ax.set_xlabel(f"{labels[dims[0]]} [m]")
+    ax.set_ylabel(f"{labels[dims[1]]} [m]")
+    what = "top-down view" if view == "top" else "side view"
+    ax.set_title(f"{scenario.name}: {what}, paths of the body centres (bodies at {len(idx)} instants)")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     return _save(fig, Path(path))
