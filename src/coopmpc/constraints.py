@@ -29,6 +29,7 @@ import casadi as ca
 import numpy as np
 
 from coopmpc.geometry import contact_function_maximum
+from coopmpc.system import CALL_DERIVATIVES
 
 if TYPE_CHECKING:
     from coopmpc.scenario import Scenario
@@ -155,7 +156,7 @@ def state_constraints(scenario: Scenario, system: System) -> ConstraintSet:
     qdot_max = scenario.qdot_max()
     for k, name in enumerate(names_q):
         add(qdot[k], -qdot_max[k], qdot_max[k], f"{name} speed bound", "velocity")
-    fn = ca.Function("state_constraints", [x], [ca.vertcat(*exprs)], ["x"], ["g"])
+    fn = ca.Function("state_constraints", [x], [ca.vertcat(*exprs)], ["x"], ["g"], CALL_DERIVATIVES)
     return ConstraintSet(fn, np.array(lo, float), np.array(hi, float), names, kinds)
 
 
@@ -177,7 +178,7 @@ def input_constraints(
     for i, a in enumerate(system.agents):
         J = system.agent_terms[i](q[system.q_slices[i]], ca.DM.zeros(a.chain.nq))[0]
         taus.append(J.T @ u[i * system.m : (i + 1) * system.m])
-    fn = ca.Function("torques", [x, u], [ca.vertcat(*taus)], ["x", "u"], ["tau"])
+    fn = ca.Function("torques", [x, u], [ca.vertcat(*taus)], ["x", "u"], ["tau"], CALL_DERIVATIVES)
     names = [f"{n} torque" for n in system.state_names[2 * system.m :]]
     cs = ConstraintSet(fn, -u_max, u_max, names, ["torque"] * len(names))
     big = np.full_like(u_max, np.inf)

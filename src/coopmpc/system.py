@@ -44,6 +44,8 @@ from coopmpc.robots import (
 )
 
 POSE_COORDS = ("x", "y", "z", "phi", "theta", "psi")
+#: Options of the model functions that the OCP calls (see ``System.f``).
+CALL_DERIVATIVES = {"jac_penalty": 0}
 VELOCITY_COORDS = ("vx", "vy", "vz", "wx", "wy", "wz")
 
 
@@ -289,7 +291,10 @@ class System:
         energy += object_energy(self.object, p_O, eta_O, v6)
         self.x_sym, self.u_sym = x, u
         self.f_expr = ca.vertcat(f1, f2, f3)
-        self.f = ca.Function("f", [x, u], [self.f_expr], ["x", "u"], ["xdot"])
+        # jac_penalty 0: derivatives of calls to f (in the MX transcription) go through its one
+        # Jacobian, not through forward/reverse functions for each number of directions: 13x
+        # less generated code for two 11-joint agents (229 -> 17 MB for IPOPT's jac_g)
+        self.f = ca.Function("f", [x, u], [self.f_expr], ["x", "u"], ["xdot"], CALL_DERIVATIVES)
         self.coupled = ca.Function(
             "coupled", [x], [M_t, C_t, g_t, G, G_dot], ["x"], ["M", "C", "g", "G", "G_dot"]
         )
