@@ -32,7 +32,8 @@ options.  The default is ``-O3``; ``-march=native`` is deliberately not the defa
 not identify the CPU, so a cache folder shared between machines (e.g. a network home) could hand a library
 with unsupported instructions to an older CPU, and because it enables fused multiply-add, which changes
 results in the last bits (about 1e-13 relative to the virtual machine).  Large functions compile noticeably
-faster with ``-O1`` at about the same speed.
+faster with ``-O1`` at about the same speed, so sources above ``LARGE_SOURCE_MB`` (4 MB) get ``-O1`` when
+the default flags are asked for.
 
 If no compiler is found, or generating or compiling fails, or the source is larger than
 ``$COOPMPC_COMPILE_MAX_MB`` (default 40 MB: the oracles of large teams of long chains, which would take
@@ -93,6 +94,10 @@ __all__ = [
 
 #: Default optimisation flags; ``-fPIC -shared`` are always added on top.
 DEFAULT_FLAGS: tuple[str, ...] = ("-O3",)
+#: With the default flags, sources above this size (MB) are compiled with ``LARGE_SOURCE_FLAGS``:
+#: gcc -O3 on a 5 MB source took 190 s against 96 s at -O1, and needs GBs of memory beyond.
+LARGE_SOURCE_MB = 4.0
+LARGE_SOURCE_FLAGS: tuple[str, ...] = ("-O1",)
 
 _REQUIRED_FLAGS: tuple[str, ...] = ("-fPIC", "-shared")
 _LIBS: tuple[str, ...] = ("-lm",)
@@ -216,6 +221,8 @@ def _compile(
         _warn(f"cannot generate C code for CasADi function {name!r}: {exc}")
         return CompileResult(fn, "fallback", None, None)
 
+    if tuple(flags) == DEFAULT_FLAGS and len(source) > LARGE_SOURCE_MB * 1e6:
+        flags = LARGE_SOURCE_FLAGS
     command = [*shlex.split(compiler), *flags, *_REQUIRED_FLAGS]
     digest = _digest(source, command)
     folder = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
@@ -282,7 +289,8 @@ def compile_function_info(
     Args:
         fn: Any code-generatable CasADi function (SX or MX).
         cache_dir: Folder of the library cache; default :func:`default_cache_dir`.  Created if missing.
-        flags: Compiler flags besides the always-added ``-fPIC -shared``; default ``("-O3",)``.
+        flags: Compiler flags besides the always-added ``-fPIC -shared``; default ``("-O3",)``, or
+            ``("-O1",)`` for a source above ``LARGE_SOURCE_MB``.
         with_derivatives: Also compile first-order forward, reverse and Jacobian functions so the result
             supports first-order AD (see the module docstring; higher orders are never available).
 
