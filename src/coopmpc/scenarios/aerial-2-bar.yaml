@@ -13,14 +13,14 @@ notes: >
   Redundancy resolution: joint weights [1, 1, 1] (base translations), [0.5, 0.5, 0.5] (base
   Euler angles) and 20 on the five arm joints, so that the drones fly and tilt with the bar
   and the arms only adjust: along the path the arm joints stay within 0.06 rad of 0 (limits
-  +-1.67 rad from the URDF) and the bases pitch to 0.41 rad at the goal (0.59 at most in the
+  +-1.67 rad from the URDF) and the bases pitch to 0.41 rad at the goal (0.57 at most in the
   transient). The inertia-weighted resolution (the default) is unusable here: the light arm
   does most of the motion, a straight-line transfer drives joint 3 to -2.2 rad (beyond its
   limit) and the base pitch to -1.53 rad (Euler singularity). q_des is the configuration the
   closed loop reaches at the goal through this resolution (the null-space motion is not
   controlled, so the joints have no unique goal; Q is zero on all joints), refined by inverse
   kinematics; q_des only sets u_des and the linearisation of the Riccati P. theta_max = 0.7
-  rad bounds the object pitch (goal 0.524, transient overshoot about 0.64) and the bases' pitch.
+  rad bounds the object pitch (goal 0.524, transient overshoot 0.62) and the bases' pitch.
   det(J J^T) of the 6x11 Jacobians is about 16-17 over the motion (the 6-DOF base alone spans
   the task), det_min = 1. Holding wrench (minimum norm): fz 20.4 N per agent at the start,
   19.6 / 21.3 N at the goal, my -1.18 N m at the goal; u_max = [20, 20, 50] N and [4, 4, 4]
