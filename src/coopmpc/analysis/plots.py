@@ -60,7 +60,7 @@ def _time_series(ax, t, Y, names, ylabel, title):
 
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
 
@@ -273,5 +273,8 @@ def plot_paths(
     what = "top-down view" if view == "top" else "side view"
     ax.set_title(f"{scenario.name}: {what}, paths of the body centres (bodies at {len(idx)} instants)")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    if view == "top":
+        ax.legend(loc="best", fontsize=8)
+    else:  # a wide, short view: the legend beside it, not over the paths or the title
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     return _save(fig, Path(path))
