@@ -116,14 +116,14 @@ class GaussNewtonQP:
     ) -> tuple[np.ndarray, np.ndarray, bool, str]:
         """QP step d from w (linearised as g, A, grad); returns (d, lam_g, success, status)."""
         ocp = self.ocp
+        if not (np.all(np.isfinite(g)) and np.all(np.isfinite(np.array(grad)))):
+            return np.zeros_like(w), np.zeros(len(g)), False, "non-finite linearisation"
         lba, uba = self.lbg - g, self.ubg - g
         lbx, ubx = ocp.lbw - w, ocp.ubw - w
         # the initial state as a bound on x_0 (HPIPM's own form) rather than as constraint rows
         x0 = ocp.layout.x_index(0)
         lbx[x0] = ubx[x0] = -g[self.x0_rows]
         lba[self.x0_rows], uba[self.x0_rows] = -np.inf, np.inf
-        if not (np.all(np.isfinite(g)) and np.all(np.isfinite(np.array(grad)))):
-            return np.zeros_like(w), np.zeros(len(g)), False, "non-finite linearisation"
         try:
             sol = self.qp(h=self.H, g=grad, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
         except RuntimeError as e:  # HPIPM errors come as exceptions; a failed solve, not a crash
