@@ -21,7 +21,7 @@ from coopmpc.robots import resolve_urdf
 from coopmpc.scenario import load_scenario
 from coopmpc.simulate import simulate
 
-NEW = ["ground-4-3d", "aerial-2-bar"]
+NEW = ["ground-4-3d", "aerial-2-bar", "tiago-3-table"]
 URDFS = {
     "aerial-2-bar": "package://hextilt_description/urdf/hextilt_flying_arm_5.urdf",
     "tiago-3-table": "package://tiago_description/robots/tiago_no_hand.urdf",
