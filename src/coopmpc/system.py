@@ -242,7 +242,7 @@ class System:
             # f_3: qdot_i = H_i v_O, H_i = J_i^W J_{O_i} (J_i^-1 J_{O_i} for a square J_i)
             H = resolved_rates(J, J_O, agent.resolution_weight(B))
             dqi = H @ v_O
-            J, J_dot, B, N, g_q, M, C, g, J_O, J_O_dot, p_E, R_E = self.agent_terms[i](qi, dqi)
+            J, _, B, _, _, M, C, g, J_O, J_O_dot, p_E, R_E = self.agent_terms[i](qi, dqi)
             # The coupled terms through H_i: since G^T M_bar G = sum H_i^T B_i H_i etc.,
             # f_2 needs no task-space inverses.
             M_eff += H.T @ B @ H
