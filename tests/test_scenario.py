@@ -319,3 +319,14 @@ def test_missing_or_malformed_files_are_rejected(tmp_path):
 
 def test_scenario_error_is_a_value_error():
     assert issubclass(ScenarioError, ValueError)
+
+
+def test_grasp_turned_by_half_a_turn_is_rejected(paper1_data):
+    """sin(angle) * axis is zero at pi as well: a gripper flipped about its axis must not pass."""
+    data = json.loads(json.dumps(paper1_data))
+    eu = list(data["agents"][0]["grasp"].get("euler", [0.0, 0.0, 0.0]))
+    eu[0] += np.pi  # the end-effector would have to be turned by pi about x to hold this grasp
+    data["agents"][0]["grasp"]["euler"] = eu
+    expected = r"agents\[0\] \(agent1\)\.q0: the initial state is not consistent"
+    with pytest.raises(ScenarioError, match=expected):
+        parse_scenario(data)

@@ -236,6 +236,7 @@ class System:
         energy = 0
         M_eff, bias, Gt_u = 0, 0, 0
         residuals, bodies_c, bodies_P, bodies_Q, manip = [], [], [], [], []
+        grasp_angles = []
         for i, agent in enumerate(self.agents):
             qi = q[self.q_slices[i]]
             J, _, B, _, _, _, _, _, J_O, _, p_E, R_E = self.agent_terms[i](qi, ca.DM.zeros(agent.chain.nq))
@@ -265,6 +266,9 @@ class System:
                     rotation_error(R_E, R_O @ ca.DM(grasp.rotation)),
                 )
             )
+            # sin(angle) * axis vanishes at a half turn too: the angle itself tells the two apart
+            cos_angle = 0.5 * (ca.trace(R_E @ (R_O @ ca.DM(grasp.rotation)).T) - 1)
+            grasp_angles.append(ca.acos(ca.fmin(ca.fmax(cos_angle, -1), 1)))
             frames = forward_kinematics(agent.chain, qi)
             fb = frames[agent.body.frame]
             c, P = ellipsoid_in_frame(fb.p, fb.R, agent.body.center, agent.body.shape)
@@ -301,6 +305,7 @@ class System:
         self.energy = ca.Function("energy", [x], [energy], ["x"], ["E"])
         self.qdot = ca.Function("qdot", [x], [f3], ["x"], ["qdot"])
         self.grasp_residual = ca.Function("grasp_residual", [x], [ca.vertcat(*residuals)], ["x"], ["r"])
+        self.grasp_angle = ca.Function("grasp_angle", [x], [ca.vertcat(*grasp_angles)], ["x"], ["angle"])
         ee = [ca.vertcat(p, rotation_to_euler(R)) for p, R in zip(p_Es, R_Es, strict=False)]
         self.ee_pose = ca.Function("ee_pose", [q], [ca.horzcat(*ee).T], ["q"], ["pose"])
         self.bodies = ca.Function(
