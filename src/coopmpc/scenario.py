@@ -509,10 +509,9 @@ def check_physics(scenario: Scenario, source: str = "") -> None:
     system = scenario.system
     problems = []
     for label, x in (("initial", scenario.x0()), ("desired", scenario.x_des())):
-        r = np.array(system.grasp_residual(x)).reshape(system.n_agents, 6)
-        angles = np.array(system.grasp_angle(x)).ravel()
+        r = np.array(system.grasp_residual(x)).reshape(system.n_agents, -1)
         for i, a in enumerate(scenario.agents):
-            err = max(float(np.linalg.norm(r[i])), float(angles[i]))  # the angle catches a half turn
+            err = float(np.linalg.norm(r[i]))
             if err > GRASP_TOLERANCE:
                 key = "q0" if label == "initial" else "q_des"
                 q_fix, res = system.inverse_kinematics(

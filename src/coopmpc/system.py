@@ -103,6 +103,21 @@ def object_to_agent_jacobian(p_O_from_E: ca.SX) -> ca.SX:
     return ca.blockcat([[ca.DM.eye(3), skew(p_O_from_E)], [ca.DM.zeros(3, 3), ca.DM.eye(3)]])
 
 
+def grasp_error(p_E: ca.SX, R_E: ca.SX, p_O: ca.SX, R_O: ca.SX, grasp: Grasp) -> ca.SX:
+    """Residual of one rigid grasp (eq. coupled kinematics), zero if and only if it holds.
+
+    Rows: position error (3), ``rotation_error`` = sin(angle) axis (3), and
+    ``1 - cos(angle)`` (1), without which an end-effector turned by half a turn
+    would pass too.
+    """
+    R_target = R_O @ ca.DM(grasp.rotation)
+    return ca.vertcat(
+        p_E - (p_O + R_O @ ca.DM(grasp.xyz)),
+        rotation_error(R_E, R_target),
+        0.5 * (3 - ca.trace(R_E @ R_target.T)),
+    )
+
+
 def grasp_matrix(object_jacobians: list[ca.SX]) -> ca.SX:
     """G = [J_{O_1}; ...; J_{O_N}] (eq. grasp matrix): lambda_O = G^T lambda_bar."""
     return ca.vertcat(*object_jacobians)
@@ -236,7 +251,6 @@ class System:
         energy = 0
         M_eff, bias, Gt_u = 0, 0, 0
         residuals, bodies_c, bodies_P, bodies_Q, manip = [], [], [], [], []
-        grasp_angles = []
         for i, agent in enumerate(self.agents):
             qi = q[self.q_slices[i]]
             J, _, B, _, _, _, _, _, J_O, _, p_E, R_E = self.agent_terms[i](qi, ca.DM.zeros(agent.chain.nq))
@@ -260,15 +274,7 @@ class System:
             R_Es.append(R_E)
             energy += 0.5 * dqi.T @ B @ dqi + potential_energy(agent.chain, qi)
             grasp = self.grasps[i]
-            residuals.append(
-                ca.vertcat(
-                    p_E - (p_O + R_O @ ca.DM(grasp.xyz)),
-                    rotation_error(R_E, R_O @ ca.DM(grasp.rotation)),
-                )
-            )
-            # sin(angle) * axis vanishes at a half turn too: the angle itself tells the two apart
-            cos_angle = 0.5 * (ca.trace(R_E @ (R_O @ ca.DM(grasp.rotation)).T) - 1)
-            grasp_angles.append(ca.acos(ca.fmin(ca.fmax(cos_angle, -1), 1)))
+            residuals.append(grasp_error(p_E, R_E, p_O, R_O, grasp))
             frames = forward_kinematics(agent.chain, qi)
             fb = frames[agent.body.frame]
             c, P = ellipsoid_in_frame(fb.p, fb.R, agent.body.center, agent.body.shape)
@@ -305,7 +311,6 @@ class System:
         self.energy = ca.Function("energy", [x], [energy], ["x"], ["E"])
         self.qdot = ca.Function("qdot", [x], [f3], ["x"], ["qdot"])
         self.grasp_residual = ca.Function("grasp_residual", [x], [ca.vertcat(*residuals)], ["x"], ["r"])
-        self.grasp_angle = ca.Function("grasp_angle", [x], [ca.vertcat(*grasp_angles)], ["x"], ["angle"])
         ee = [ca.vertcat(p, rotation_to_euler(R)) for p, R in zip(p_Es, R_Es, strict=False)]
         self.ee_pose = ca.Function("ee_pose", [q], [ca.horzcat(*ee).T], ["q"], ["pose"])
         self.bodies = ca.Function(
@@ -324,11 +329,7 @@ class System:
             pO, etaO = self.full_pose(xo)
             RO = euler_to_rotation(etaO)
             fr = forward_kinematics(agent.chain, qi)["ee"]
-            grasp = self.grasps[i]
-            r = ca.vertcat(
-                fr.p - (pO + RO @ ca.DM(grasp.xyz)),
-                rotation_error(fr.R, RO @ ca.DM(grasp.rotation)),
-            )
+            r = grasp_error(fr.p, fr.R, pO, RO, self.grasps[i])
             self._ik.append(ca.Function(f"ik_{i}", [xo, qi], [r, ca.jacobian(r, qi)]))
 
     # ------------------------------------------------------------------ numeric helpers
