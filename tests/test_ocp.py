@@ -56,6 +56,27 @@ def test_interior_substep_states_lie_on_the_trajectory(scenario):
     np.testing.assert_allclose(x_sub[:, 0], first, atol=1e-12)
 
 
+def test_interval_constraints_are_the_path_constraints_where_the_plant_goes(scenario, ocp):
+    """The rows rti checks its first input with: the state constraints at the plant's own
+    states at the substep times and at the end of the interval, and the backoff margin."""
+    system = scenario.system
+    x = moving_state(scenario)
+    u = system.holding_wrench(x) + np.array([3, 2, 1, 0.3, 3, 2, -1, 0.2])
+    c, lower, upper = ocp.interval_constraints(0.01)
+    values = np.array(c(x, u)).ravel()
+    n, substeps = len(ocp.state_set.names), scenario.controller.rk_substeps
+    assert len(values) == n * substeps and ocp.torque_set is None  # paper-1: box inputs
+    plant = Plant(system, rtol=1e-12, atol=1e-12, record=substeps)
+    _, xs = plant.step(x, u, 0.0, scenario.controller.h)
+    for j in range(substeps):
+        expected = np.array(ocp.state_set.function(xs[j])).ravel()
+        np.testing.assert_allclose(values[j * n : (j + 1) * n], expected, atol=1e-4)  # RK4, 2 x 50 ms
+    lo, hi = ocp.state_set.tightened(0.01)
+    np.testing.assert_array_equal(lower, np.tile(lo, substeps))
+    np.testing.assert_array_equal(upper, np.tile(hi, substeps))
+    assert np.all(upper[np.isfinite(upper)] < np.tile(ocp.state_set.upper, substeps)[np.isfinite(upper)])
+
+
 def test_minimal_coordinates_are_tangent_to_the_grasp_constraint(scenario):
     system = scenario.system
     x_des = scenario.x_des()

@@ -55,6 +55,21 @@ def test_rti_reports_the_constraint_violation_of_its_iterate(problem):
     assert sol.iterations == 1 and sol.success
     assert "violation" in sol.status
     assert rti.last_feedback_time > 0 and rti.last_preparation_time > 0
+    # the input it returns is admissible over the first interval on the nonlinear model
+    c, lower, upper = ocp.interval_constraints(0.5 * sc.controller.backoff)
+    values = np.array(c(x1, ocp.layout.unpack(sol.w)[1][0])).ravel()
+    assert np.all((values >= lower) & (values <= upper))
+
+
+def test_rti_corrects_or_rejects_an_inadmissible_first_interval(problem):
+    """With a margin no input can keep (bounds tightened past each other), rti takes its
+    corrections and then reports the step as failed rather than apply the input."""
+    sc, ocp, x0, reference = problem
+    rti = make_backend("rti", ocp, {"first_interval_margin": 1e4, "max_corrections": 2})
+    rti.solve(x0, ocp.initial_guess(x0), None)
+    sol = rti.solve(x0, ocp.shifted_guess(reference.w, x0), None)
+    assert not sol.success and "first interval" in sol.status
+    assert sol.iterations == 3
 
 
 def test_rti_fails_honestly_when_its_iterate_is_far_from_feasible(problem):

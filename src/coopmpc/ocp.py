@@ -310,6 +310,28 @@ class OptimalControlProblem:
         eq = [r[3] for r in rows for _ in range(r[0].shape[0])]
         return {"x": W, "p": p, "f": J, "g": g}, lbg, ubg, eq, ng_stage
 
+    def interval_constraints(self, margin: float) -> tuple[ca.Function, np.ndarray, np.ndarray]:
+        """(c(x, u), lower, upper): the path constraints over one interval run from (x, u).
+
+        The state constraints at the interior substeps and at F(x, u), tightened by
+        ``margin`` (as ``backoff``, plainly: collisions as h >= 0, no barrier), and the
+        torques: what the plant meets over the next sampling period if the prediction
+        model is exact. A solver whose plan is only approximately admissible (``rti``)
+        checks its first input with it.
+        """
+        x, u = ca.SX.sym("x", self.system.nx), ca.SX.sym("u", self.system.nu)
+        x_next, x_sub = self.F(x, u)
+        states = [x_sub[:, j] for j in range(x_sub.shape[1])] + [x_next]
+        lo, hi = self.state_set.tightened(margin)
+        rows = [self.state_set.function(s) for s in states]
+        lows, highs = [lo] * len(states), [hi] * len(states)
+        if self.torque_set is not None:
+            rows.append(self.torque_set.function(x, u))
+            lows.append(self.torque_set.lower)
+            highs.append(self.torque_set.upper)
+        fn = ca.Function("interval_constraints", [x, u], [ca.vertcat(*rows)], ["x", "u"], ["c"])
+        return fn, np.concatenate(lows), np.concatenate(highs)
+
     def terminal_input(self, x: np.ndarray) -> np.ndarray:
         """u_f: the LQR terminal controller u_des - K e (the holding wrench without a Riccati P), in U."""
         u = self.u_hold.copy() if self.K is None else self.u_hold - self.K @ (x - self.x_des)

@@ -15,6 +15,16 @@ the QP with HPIPM's Riccati-based interior-point method through CasADi's ``conic
   reported. The first call is solved to convergence (an initialisation), and every
   iterate's constraint violation is checked: above ``violation_tol`` the step is
   reported as failed and the controller falls back.
+
+  The first interval is the one the plant will run: after the step, the path
+  constraints over it (the states at the RK4 substeps and at F(x_0, u_0), the
+  torques) are evaluated on the nonlinear model. The QP only kept their
+  linearisation, which is off by the step's second order (on paper-1 by 5 % of a
+  speed bound). They must hold with ``first_interval_margin`` of the backoff kept
+  (0.5: bounds tightened by backoff / 2); while they do not, another SQP step is
+  taken from the new iterate (at most ``max_corrections``), and if that does not
+  suffice the step is reported as failed. The applied input is thus admissible on
+  the model, not only on its linearisation.
 """
 
 from __future__ import annotations
@@ -38,6 +48,8 @@ DEFAULTS: dict[str, Any] = {
     "tol_step": 1e-6,
     "tol_violation": 1e-6,
     "violation_tol": 1.0,  # rti: largest acceptable constraint violation of an iterate
+    "first_interval_margin": 0.5,  # rti: share of the backoff the first input must keep
+    "max_corrections": 3,  # rti: extra SQP steps per sample to keep it
     "regularization": 1e-6,  # added to the QP Hessian
     # HPIPM boxes every state (infinite bounds become 1e8), which makes tighter residuals
     # unreachable within its iteration limit on these problems
@@ -64,6 +76,11 @@ def _silenced_stdout() -> Iterator[None]:
     finally:
         os.dup2(saved, 1)
         os.close(saved)
+
+
+def _violation(g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
+    """Largest violation of lower <= g <= upper."""
+    return float(np.max(np.maximum(np.maximum(lower - g, g - upper), 0.0), initial=0.0))
 
 
 class GaussNewtonQP:
@@ -105,7 +122,7 @@ class GaussNewtonQP:
 
     def violation(self, g: np.ndarray) -> float:
         """Largest violation of lbg <= g <= ubg."""
-        return float(np.max(np.maximum(np.maximum(self.lbg - g, g - self.ubg), 0.0), initial=0.0))
+        return _violation(g, self.lbg, self.ubg)
 
     def l1_violation(self, g: np.ndarray) -> float:
         """Sum of the violations (the l1 merit term)."""
@@ -205,6 +222,10 @@ class RtiBackend(_SqpBase):
     def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
         super().__init__(ocp, options, time_limit)
         self.initialised = False
+        check, self.first_lower, self.first_upper = ocp.interval_constraints(
+            self.options["first_interval_margin"] * ocp.scenario.controller.backoff
+        )
+        self.first_interval = compile_function(check) if self.options["compile"] else check
         self.last_feedback_time = float("nan")
         self.last_preparation_time = float("nan")
 
@@ -215,7 +236,7 @@ class RtiBackend(_SqpBase):
             sol = self.converge(x0, np.array(w_guess, float), start)
             self.initialised = sol.success
             return sol
-        gn, ocp = self.gn, self.ocp
+        gn, ocp, opt = self.gn, self.ocp, self.options
         w = np.array(w_guess, float)
         p = ocp.parameters(x0)
         # preparation: linearise at the shifted guess (independent of the new measurement but
@@ -228,14 +249,32 @@ class RtiBackend(_SqpBase):
         d, lam, ok, qp_status = gn.step(w, g, A, grad)
         done = time.perf_counter()
         self.last_preparation_time, self.last_feedback_time = prep - start, done - prep
+        steps = 1
+        u0 = ocp.layout.u_index(0)
+        while ok:
+            w = w + d
+            c = np.array(self.first_interval(x0, w[u0])).ravel()
+            viol_first = _violation(c, self.first_lower, self.first_upper)
+            if steps > opt["max_corrections"] or viol_first == 0.0:
+                break
+            # the first interval, which the plant runs next, is inadmissible on the model: correct
+            g, A, grad = gn.lin(w, p)
+            d, lam, ok, qp_status = gn.step(w, np.array(g).ravel(), A, grad)
+            steps += 1
         if not ok:
-            return Solution(w, lam, False, f"QP failed: {qp_status}", 1, done - start, np.nan)
-        w = w + d
+            elapsed = time.perf_counter() - start
+            return Solution(w, lam, False, f"QP failed: {qp_status}", steps, elapsed, np.nan)
         g_new, J = gn.res(w, p)
         viol = gn.violation(np.array(g_new).ravel())
         elapsed = time.perf_counter() - start
-        if viol > self.options["violation_tol"]:
+        if viol > opt["violation_tol"] or viol_first > 0.0:
             return Solution(
-                w, lam, False, f"iterate violates constraints by {viol:.2e}", 1, elapsed, float(J)
+                w,
+                lam,
+                False,
+                f"iterate violates constraints by {viol:.2e} (first interval {viol_first:.2e})",
+                steps,
+                elapsed,
+                float(J),
             )
-        return Solution(w, lam, True, f"rti step (violation {viol:.1e})", 1, elapsed, float(J))
+        return Solution(w, lam, True, f"rti step (violation {viol:.1e})", steps, elapsed, float(J))
