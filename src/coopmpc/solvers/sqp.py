@@ -47,6 +47,7 @@ DEFAULTS: dict[str, Any] = {
     "max_iter": 50,
     "tol_step": 1e-6,
     "tol_violation": 1e-6,
+    "tol_kkt": 1e-6,  # stationarity and complementarity, relative to the cost gradient
     "violation_tol": 1.0,  # rti: largest acceptable constraint violation of an iterate
     "first_interval_margin": 0.5,  # rti: share of the backoff the first input must keep
     "max_corrections": 3,  # rti: extra SQP steps per sample to keep it
@@ -128,13 +129,38 @@ class GaussNewtonQP:
         """Sum of the violations (the l1 merit term)."""
         return float(np.sum(np.maximum(np.maximum(self.lbg - g, g - self.ubg), 0.0)))
 
+    def kkt_residual(
+        self, w: np.ndarray, g: np.ndarray, A: ca.DM, grad: ca.DM, lam_g: np.ndarray, lam_x: np.ndarray
+    ) -> float:
+        """Stationarity and complementarity of (w, lam_g, lam_x), relative to the cost gradient.
+
+        ``|grad J + A^T lam_g + lam_x|`` and ``|lam| * distance to its bound`` (CasADi's
+        signs: negative multipliers on lower bounds), both over ``max(1, |grad J|)``, with the
+        initial-state rows carried by the multipliers of x_0's bounds, as in the QP.
+        """
+        grad = np.array(grad).ravel()
+        stationarity = grad + np.array(A.T @ ca.DM(lam_g)).ravel() + lam_x
+        free = np.ones(len(w), bool)
+        free[self.ocp.layout.x_index(0)] = False
+        lam = np.concatenate([lam_g, lam_x[free]])
+        dist = np.concatenate(
+            [
+                np.where(lam_g < 0, g - self.lbg, self.ubg - g),
+                np.where(lam_x < 0, w - self.ocp.lbw, self.ocp.ubw - w)[free],
+            ]
+        )
+        # on an infinite bound the multiplier itself is the error
+        comp = np.abs(lam) * np.where(np.isfinite(dist), np.abs(dist), 1.0)
+        scale = max(1.0, float(np.max(np.abs(grad), initial=0.0)))
+        return float(max(np.max(np.abs(stationarity), initial=0.0), np.max(comp, initial=0.0))) / scale
+
     def step(
         self, w: np.ndarray, g: np.ndarray, A: ca.DM, grad: ca.DM
-    ) -> tuple[np.ndarray, np.ndarray, bool, str]:
-        """QP step d from w (linearised as g, A, grad); returns (d, lam_g, success, status)."""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool, str]:
+        """QP step d from w (linearised as g, A, grad); returns (d, lam_g, lam_x, success, status)."""
         ocp = self.ocp
         if not (np.all(np.isfinite(g)) and np.all(np.isfinite(np.array(grad)))):
-            return np.zeros_like(w), np.zeros(len(g)), False, "non-finite linearisation"
+            return np.zeros_like(w), np.zeros(len(g)), np.zeros_like(w), False, "non-finite linearisation"
         lba, uba = self.lbg - g, self.ubg - g
         lbx, ubx = ocp.lbw - w, ocp.ubw - w
         # the initial state as a bound on x_0 (HPIPM's own form) rather than as constraint rows
@@ -144,11 +170,13 @@ class GaussNewtonQP:
         try:
             sol = self.qp(h=self.H, g=grad, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
         except RuntimeError as e:  # HPIPM errors come as exceptions; a failed solve, not a crash
-            return np.zeros_like(w), np.zeros(len(g)), False, f"QP error: {str(e).splitlines()[-1][:80]}"
+            status = f"QP error: {str(e).splitlines()[-1][:80]}"
+            return np.zeros_like(w), np.zeros(len(g)), np.zeros_like(w), False, status
         st = self.qp.stats()
         d = np.array(sol["x"]).ravel()
         ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(d)))
-        return d, np.array(sol["lam_a"]).ravel(), ok, str(st.get("return_status", ""))
+        lam_g, lam_x = np.array(sol["lam_a"]).ravel(), np.array(sol["lam_x"]).ravel()
+        return d, lam_g, lam_x, ok, str(st.get("return_status", ""))
 
 
 class _SqpBase:
@@ -165,23 +193,38 @@ class _SqpBase:
         self.gn = GaussNewtonQP(ocp, merged)
 
     def converge(self, x0: np.ndarray, w: np.ndarray, start: float) -> Solution:
-        """Full SQP with an l1-merit backtracking line search."""
+        """Full SQP with an l1-merit backtracking line search, to a KKT point.
+
+        Converged when the iterate is feasible to ``tol_violation`` and either its KKT
+        residual (:meth:`GaussNewtonQP.kkt_residual`, with the multipliers of the QPs
+        averaged along the accepted steps) is below ``tol_kkt`` or the step is below
+        ``tol_step``. The Gauss-Newton Hessian leaves out the constraints' curvature, so
+        the steps can shrink slowly while the KKT residual is already small.
+        """
         gn, ocp, opt = self.gn, self.ocp, self.options
         p = ocp.parameters(x0)
         mu = 10.0
-        lam = np.zeros(len(gn.lbg))
+        lam_g, lam_x = np.zeros(len(gn.lbg)), np.zeros(len(w))
         status = "max_iter"
-        it = 0
+        qps = 0
         J = float(ocp.objective(w, p))  # the cost at the current iterate, kept from the line search
-        for it in range(1, opt["max_iter"] + 1):
+        for _ in range(opt["max_iter"]):
             g, A, grad = gn.lin(w, p)
             g = np.array(g).ravel()
-            d, lam, ok, qp_status = gn.step(w, g, A, grad)
+            if (
+                qps
+                and gn.violation(g) < opt["tol_violation"]
+                and gn.kkt_residual(w, g, A, grad, lam_g, lam_x) < opt["tol_kkt"]
+            ):
+                status = "converged"
+                break
+            d, lam_qp, lam_x_qp, ok, qp_status = gn.step(w, g, A, grad)
+            qps += 1
             if not ok:
                 return Solution(
-                    w, lam, False, f"QP failed: {qp_status}", it, time.perf_counter() - start, np.nan
+                    w, lam_g, False, f"QP failed: {qp_status}", qps, time.perf_counter() - start, np.nan
                 )
-            mu = max(mu, 1.1 * float(np.max(np.abs(lam), initial=0.0)))
+            mu = max(mu, 1.1 * float(np.max(np.abs(lam_qp), initial=0.0)))
             phi0 = J + mu * gn.l1_violation(g)
             slope = float(np.dot(np.array(grad).ravel(), d)) - mu * gn.l1_violation(g)
             alpha = 1.0
@@ -192,14 +235,17 @@ class _SqpBase:
                     break
                 alpha *= 0.5
             w, J = w + alpha * d, float(J_new)
-            viol = gn.violation(np.array(g_new).ravel())
-            if np.max(np.abs(d)) < opt["tol_step"] and viol < opt["tol_violation"]:
+            lam_g, lam_x = lam_g + alpha * (lam_qp - lam_g), lam_x + alpha * (lam_x_qp - lam_x)
+            if (
+                np.max(np.abs(d)) < opt["tol_step"]
+                and gn.violation(np.array(g_new).ravel()) < opt["tol_violation"]
+            ):
                 status = "converged"
                 break
             if self.time_limit is not None and time.perf_counter() - start > self.time_limit:
                 status = "time limit"
                 break
-        return Solution(w, lam, status == "converged", status, it, time.perf_counter() - start, J)
+        return Solution(w, lam_g, status == "converged", status, qps, time.perf_counter() - start, J)
 
 
 @register("sqp")
@@ -246,7 +292,7 @@ class RtiBackend(_SqpBase):
         prep = time.perf_counter()
         # feedback: the QP with the measured state
         g[gn.x0_rows] = w[ocp.layout.x_index(0)] - x0
-        d, lam, ok, qp_status = gn.step(w, g, A, grad)
+        d, lam, _, ok, qp_status = gn.step(w, g, A, grad)
         done = time.perf_counter()
         self.last_preparation_time, self.last_feedback_time = prep - start, done - prep
         steps = 1
@@ -259,7 +305,7 @@ class RtiBackend(_SqpBase):
                 break
             # the first interval, which the plant runs next, is inadmissible on the model: correct
             g, A, grad = gn.lin(w, p)
-            d, lam, ok, qp_status = gn.step(w, np.array(g).ravel(), A, grad)
+            d, lam, _, ok, qp_status = gn.step(w, np.array(g).ravel(), A, grad)
             steps += 1
         if not ok:
             elapsed = time.perf_counter() - start
