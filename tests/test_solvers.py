@@ -10,6 +10,7 @@ import pytest
 from coopmpc import codegen
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.scenario import load_scenario
+from coopmpc.simulate import Plant
 from coopmpc.solvers import BACKENDS, make_backend
 
 
@@ -118,3 +119,26 @@ def test_qp_errors_are_reported_not_raised(problem, monkeypatch):
     monkeypatch.setattr(sqp.gn, "qp", broken)
     sol = sqp.solve(x0, ocp.initial_guess(x0), None)
     assert not sol.success and "QP error" in sol.status
+
+
+def test_sqp_converges_where_the_gauss_newton_steps_alone_stall():
+    """paper-1 one sample after the start: the constraints' curvature, weighted by multipliers
+    of about 4e3, is left out of the Gauss-Newton Hessian, and full steps were rejected by the
+    merit function for 50 iterations. The Levenberg-Marquardt term that grows on each rejected
+    step (and shrinks on each full one) lets sqp reach ipopt's solution."""
+    sc = load_scenario("paper-1")
+    ocp = OptimalControlProblem(sc)
+    ipopt = make_backend("ipopt", ocp)
+    x0 = sc.x0()
+    first = ipopt.solve(x0, ocp.initial_guess(x0), None)
+    _, xs = Plant(sc.system).step(x0, ocp.layout.unpack(first.w)[1][0], 0.0, sc.controller.h)
+    x1 = xs[-1]
+    guess = ocp.shifted_guess(first.w, x1)
+    reference = ipopt.solve(x1, guess, None)
+    sqp = make_backend("sqp", ocp)
+    sol = sqp.solve(x1, guess, None)
+    assert reference.success and sol.success, sol.status
+    assert sol.iterations > 1  # not a trivial warm start
+    assert abs(sol.objective - reference.objective) <= 1e-6 * abs(reference.objective)
+    g, A, grad = sqp.gn.lin(sol.w, ocp.parameters(x1))
+    assert sqp.gn.violation(np.array(g).ravel()) < sqp.options["tol_violation"]

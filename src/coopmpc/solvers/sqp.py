@@ -44,7 +44,7 @@ from coopmpc.ocp import OptimalControlProblem
 from coopmpc.solvers import Solution, compile_by_default, register
 
 DEFAULTS: dict[str, Any] = {
-    "max_iter": 50,
+    "max_iter": 200,
     "tol_step": 1e-6,
     "tol_violation": 1e-6,
     "tol_kkt": 1e-6,  # stationarity and complementarity, relative to the cost gradient
@@ -52,6 +52,7 @@ DEFAULTS: dict[str, Any] = {
     "first_interval_margin": 0.5,  # rti: share of the backoff the first input must keep
     "max_corrections": 3,  # rti: extra SQP steps per sample to keep it
     "regularization": 1e-6,  # added to the QP Hessian
+    "regularization_max": 1e4,  # sqp: Levenberg-Marquardt bound
     # HPIPM boxes every state (infinite bounds become 1e8), which makes tighter residuals
     # unreachable within its iteration limit on these problems
     "hpipm": {
@@ -101,9 +102,9 @@ class GaussNewtonQP:
         H = ca.Function("H", [ocp.nlp["x"], ocp.nlp["p"]], [ca.hessian(ocp.nlp["f"], ocp.nlp["x"])[0]])
         # P is only semidefinite (zero on the redundant q block of x_N): regularise the QP (the
         # sum keeps H's stage-wise sparsity, which HPIPM needs)
-        self.H = H(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des)) + options[
-            "regularization"
-        ] * ca.DM.eye(ocp.layout.nw)
+        self.H_cost = H(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des))
+        self.eye = ca.DM.eye(ocp.layout.nw)
+        self.H = self.hessian(options["regularization"])
         _, A, _ = lin(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des))
         N, nx, nu = ocp.N, ocp.system.nx, ocp.system.nu
         qp_opts = {
@@ -120,6 +121,10 @@ class GaussNewtonQP:
                 h=self.H, g=np.zeros(ocp.layout.nw), a=A, lba=self.lbg, uba=self.ubg, lbx=ocp.lbw, ubx=ocp.ubw
             )
         self.x0_rows = slice(nx, 2 * nx)  # g = [gap_0, x_0 - x(t_i), ...]
+
+    def hessian(self, regularization: float) -> ca.DM:
+        """The QP Hessian: the cost's (Gauss-Newton) plus ``regularization`` times the identity."""
+        return self.H_cost + regularization * self.eye
 
     def violation(self, g: np.ndarray) -> float:
         """Largest violation of lbg <= g <= ubg."""
@@ -155,9 +160,10 @@ class GaussNewtonQP:
         return float(max(np.max(np.abs(stationarity), initial=0.0), np.max(comp, initial=0.0))) / scale
 
     def step(
-        self, w: np.ndarray, g: np.ndarray, A: ca.DM, grad: ca.DM
+        self, w: np.ndarray, g: np.ndarray, A: ca.DM, grad: ca.DM, H: ca.DM | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool, str]:
-        """QP step d from w (linearised as g, A, grad); returns (d, lam_g, lam_x, success, status)."""
+        """QP step d from w (linearised as g, A, grad; Hessian H, default :attr:`H`);
+        returns (d, lam_g, lam_x, success, status)."""
         ocp = self.ocp
         if not (np.all(np.isfinite(g)) and np.all(np.isfinite(np.array(grad)))):
             return np.zeros_like(w), np.zeros(len(g)), np.zeros_like(w), False, "non-finite linearisation"
@@ -168,7 +174,7 @@ class GaussNewtonQP:
         lbx[x0] = ubx[x0] = -g[self.x0_rows]
         lba[self.x0_rows], uba[self.x0_rows] = -np.inf, np.inf
         try:
-            sol = self.qp(h=self.H, g=grad, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+            sol = self.qp(h=self.H if H is None else H, g=grad, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
         except RuntimeError as e:  # HPIPM errors come as exceptions; a failed solve, not a crash
             status = f"QP error: {str(e).splitlines()[-1][:80]}"
             return np.zeros_like(w), np.zeros(len(g)), np.zeros_like(w), False, status
@@ -205,6 +211,7 @@ class _SqpBase:
         p = ocp.parameters(x0)
         mu = 10.0
         lam_g, lam_x = np.zeros(len(gn.lbg)), np.zeros(len(w))
+        reg = opt["regularization"]
         status = "max_iter"
         qps = 0
         J = float(ocp.objective(w, p))  # the cost at the current iterate, kept from the line search
@@ -218,7 +225,7 @@ class _SqpBase:
             ):
                 status = "converged"
                 break
-            d, lam_qp, lam_x_qp, ok, qp_status = gn.step(w, g, A, grad)
+            d, lam_qp, lam_x_qp, ok, qp_status = gn.step(w, g, A, grad, gn.hessian(reg))
             qps += 1
             if not ok:
                 return Solution(
@@ -235,6 +242,11 @@ class _SqpBase:
                     break
                 alpha *= 0.5
             w, J = w + alpha * d, float(J_new)
+            reg = (
+                max(reg / 10, opt["regularization"])
+                if alpha == 1.0
+                else min(10 * reg, opt["regularization_max"])
+            )
             lam_g, lam_x = lam_g + alpha * (lam_qp - lam_g), lam_x + alpha * (lam_x_qp - lam_x)
             if (
                 np.max(np.abs(d)) < opt["tol_step"]
