@@ -231,29 +231,42 @@ def plot_scaling(rows: list[dict], path: Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, study, label in (
         (axes[0], "agents", "agents N (horizon 5)"),
         (axes[1], "horizon", "horizon intervals (N = 3 agents)"),
     ):
+        lowest = None
         for solver in sorted({r["solver"] for r in rows}):
             pts = [
                 (r["value"], r["median ms"]) for r in rows if r["study"] == study and r["solver"] == solver
             ]
             if pts:
                 ax.plot(*zip(*pts, strict=True), "o-", label=solver)
+                if lowest is None or pts[0][1] < lowest[0][1]:
+                    lowest = pts
+        if lowest:  # what linear growth from the fastest back-end's first point would be
+            x0, t0 = lowest[0]
+            xs = [x for x, _ in lowest]
+            ax.plot(xs, [t0 * x / x0 for x in xs], "k:", lw=1, label="linear growth")
+        ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.set_xticks(sorted({r["value"] for r in rows if r["study"] == study}))
+        ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel(label)
         ax.set_ylabel("median solve time per step [ms]")
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend()
     for ax in axes:
         ax.axhline(100.0, color="r", ls="--", lw=1)
         ax.text(ax.get_xlim()[0], 110, " h = 100 ms (real time)", color="r", fontsize=8)
     code = "compiled code" if compile_by_default() else "CasADi virtual machine (COOPMPC_COMPILE=0)"
     fig.suptitle(f"coopmpc scaling (paper-2's line of agents), {code}")
-    fig.tight_layout()
+    handles, labels = axes[1].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
