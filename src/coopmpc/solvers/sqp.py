@@ -95,7 +95,15 @@ class GaussNewtonQP:
         lin = ca.Function(
             "coopmpc_lin", [w, p], [nlp["g"], ca.jacobian(nlp["g"], w), ca.gradient(nlp["f"], w)]
         )
-        res = ca.Function("coopmpc_res", [w, p], [nlp["g"], nlp["f"]])
+        # the residuals, and the path constraints of the first interval run from the measured
+        # state x(t_i) = p[:nx] with u_0 (what the plant meets next; rti checks them)
+        first, self.first_lower, self.first_upper = ocp.interval_constraints(
+            options["first_interval_margin"] * ocp.scenario.controller.backoff
+        )
+        nx = ocp.system.nx
+        res = ca.Function(
+            "coopmpc_res", [w, p], [nlp["g"], nlp["f"], first(p[:nx], w[ocp.layout.u_index(0)])]
+        )
         if options["compile"]:
             lin, res = compile_function(lin), compile_function(res)
         self.lin, self.res = lin, res
@@ -236,7 +244,7 @@ class _SqpBase:
             slope = float(np.dot(np.array(grad).ravel(), d)) - mu * gn.l1_violation(g)
             alpha = 1.0
             while True:
-                g_new, J_new = gn.res(w + alpha * d, p)
+                g_new, J_new, _ = gn.res(w + alpha * d, p)
                 phi = float(J_new) + mu * gn.l1_violation(np.array(g_new).ravel())
                 if phi <= phi0 + 1e-4 * alpha * min(slope, 0.0) or alpha < 1e-4:
                     break
@@ -280,10 +288,6 @@ class RtiBackend(_SqpBase):
     def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
         super().__init__(ocp, options, time_limit)
         self.initialised = False
-        check, self.first_lower, self.first_upper = ocp.interval_constraints(
-            self.options["first_interval_margin"] * ocp.scenario.controller.backoff
-        )
-        self.first_interval = compile_function(check) if self.options["compile"] else check
         self.last_feedback_time = float("nan")
         self.last_preparation_time = float("nan")
 
@@ -308,11 +312,10 @@ class RtiBackend(_SqpBase):
         done = time.perf_counter()
         self.last_preparation_time, self.last_feedback_time = prep - start, done - prep
         steps = 1
-        u0 = ocp.layout.u_index(0)
         while ok:
             w = w + d
-            c = np.array(self.first_interval(x0, w[u0])).ravel()
-            viol_first = _violation(c, self.first_lower, self.first_upper)
+            g_new, J, c = gn.res(w, p)
+            viol_first = _violation(np.array(c).ravel(), gn.first_lower, gn.first_upper)
             if steps > opt["max_corrections"] or viol_first == 0.0:
                 break
             # the first interval, which the plant runs next, is inadmissible on the model: correct
@@ -322,7 +325,6 @@ class RtiBackend(_SqpBase):
         if not ok:
             elapsed = time.perf_counter() - start
             return Solution(w, lam, False, f"QP failed: {qp_status}", steps, elapsed, np.nan)
-        g_new, J = gn.res(w, p)
         viol = gn.violation(np.array(g_new).ravel())
         elapsed = time.perf_counter() - start
         if viol > opt["violation_tol"] or viol_first > 0.0:
