@@ -7,8 +7,10 @@ Gauss-Newton Hessian (the cost is quadratic, so it is the cost's exact Hessian a
 constant; the constraints' curvature is left out, as in acados' default) and solve
 the QP with HPIPM's Riccati-based interior-point method through CasADi's ``conic``.
 
-- ``sqp`` iterates to convergence with a backtracking line search on the
-  l1 merit function ``J + mu |violation|_1``.
+- ``sqp`` iterates to a KKT point with a backtracking line search on the
+  l1 merit function ``J + mu |violation|_1``, and a Levenberg-Marquardt term on the
+  Hessian that grows on each rejected full step and shrinks on each accepted one
+  (see :meth:`_SqpBase.converge`).
 - ``rti`` takes one full SQP step per sample from the shifted previous solution,
   as acados' SQP_RTI: the *preparation* (linearisation at the shifted guess) does
   not need the new measurement, only the *feedback* (the QP) does; both times are
@@ -212,8 +214,12 @@ class _SqpBase:
         Converged when the iterate is feasible to ``tol_violation`` and either its KKT
         residual (:meth:`GaussNewtonQP.kkt_residual`, with the multipliers of the QPs
         averaged along the accepted steps) is below ``tol_kkt`` or the step is below
-        ``tol_step``. The Gauss-Newton Hessian leaves out the constraints' curvature, so
-        the steps can shrink slowly while the KKT residual is already small.
+        ``tol_step``. The Gauss-Newton Hessian leaves out the constraints' curvature
+        (weighted by multipliers of 4e3 on paper-1), so full steps can raise the nonlinear
+        violation and be cut by the line search again and again; the QP Hessian is
+        therefore ``H_cost + r I`` with r multiplied by 10 after a rejected full step (up to
+        ``regularization_max``) and divided by 10 after an accepted one (down to
+        ``regularization``), a trust region in effect.
         """
         gn, ocp, opt = self.gn, self.ocp, self.options
         p = ocp.parameters(x0)
