@@ -82,9 +82,14 @@ def _silenced_stdout() -> Iterator[None]:
         os.close(saved)
 
 
+def _excess(g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """How far each entry of g lies outside [lower, upper] (0 inside)."""
+    return np.maximum(np.maximum(lower - g, g - upper), 0.0)
+
+
 def _violation(g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
     """Largest violation of lower <= g <= upper."""
-    return float(np.max(np.maximum(np.maximum(lower - g, g - upper), 0.0), initial=0.0))
+    return float(np.max(_excess(g, lower, upper), initial=0.0))
 
 
 class GaussNewtonQP:
@@ -142,7 +147,7 @@ class GaussNewtonQP:
 
     def l1_violation(self, g: np.ndarray) -> float:
         """Sum of the violations (the l1 merit term)."""
-        return float(np.sum(np.maximum(np.maximum(self.lbg - g, g - self.ubg), 0.0)))
+        return float(np.sum(_excess(g, self.lbg, self.ubg)))
 
     def kkt_residual(
         self, w: np.ndarray, g: np.ndarray, A: ca.DM, grad: ca.DM, lam_g: np.ndarray, lam_x: np.ndarray
