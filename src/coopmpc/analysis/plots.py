@@ -4,7 +4,8 @@
 - ``object_velocities.png``: v_O (Fig. "velocities of the object");
 - ``<agent>_errors.png``: each vehicle's and arm's joint errors q_i - q_i,des;
 - ``<agent>_inputs.png``: each agent's inputs u_i with their bounds;
-- ``clearance.png``: exact clearance of every constrained pair, with the zero line;
+- ``clearance.png``: exact clearance of every constrained pair, with the zero line
+  (the six tightest named with their minimum, the others grey);
 - ``paths_top.png``: a top-down view of the paths, obstacles and bodies;
 - ``paths_side.png``: the same seen from the side (x-z), when the task has z.
 """
@@ -56,6 +57,9 @@ def _time_series(ax, t, Y, names, ylabel, title):
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8, ncol=2)
+
+
+CLEARANCE_PAIRS_NAMED = 6  # clearance.png: how many of the tightest pairs get a colour and a name
 
 
 def _save(fig, path: Path) -> Path:
@@ -193,14 +197,22 @@ def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None =
     clear = clearances(result, scenario)
     if clear:
         fig, ax = plt.subplots(figsize=(8, 4.5))
-        for name, d in clear.items():
-            ax.plot(t, d, label=name)
+        # the tightest pairs in colour, named with their minimum; the others in grey
+        order = sorted(clear, key=lambda name: float(np.min(clear[name])))
+        for k, name in enumerate(order):
+            d = clear[name]
+            if k < CLEARANCE_PAIRS_NAMED:
+                ax.plot(t, d, label=f"{name} (min {np.min(d):.3f} m)", zorder=3)
+            else:
+                ax.plot(t, d, color="0.75", lw=0.8, zorder=2)
+        if len(order) > CLEARANCE_PAIRS_NAMED:
+            ax.plot([], [], color="0.75", lw=0.8, label=f"{len(order) - CLEARANCE_PAIRS_NAMED} other pairs")
         ax.axhline(0.0, color="k", ls="--", lw=1, label="contact (0 m)")
         ax.set_xlabel("time t [s]")
         ax.set_ylabel("clearance [m]")
         ax.set_title(f"{title_run}: exact clearance between bounding ellipsoids")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
         paths.append(_save(fig, out / "clearance.png"))
 
     paths.append(plot_paths(result, out / "paths_top.png", scenario))
