@@ -25,7 +25,9 @@ def main() -> None:
 
     data = yaml.safe_load((resources.files("coopmpc") / "scenarios" / "paper-1.yaml").read_text())
     data["name"] = "custom"
-    data["description"] = "paper-1's team carries the bar to [6, 8] past an obstacle of radius 1.5 at [2, 3, 1]"
+    data["description"] = (
+        "paper-1's team carries the bar to [6, 8] past an obstacle of radius 1.5 at [2, 3, 1]"
+    )
     goal = np.array(data["object_pose0"]) + [6.0, 10.2071, 0.0, 0.0]  # a pure translation
     data["object_pose_des"] = goal.tolist()
     for agent in data["agents"]:
