@@ -37,3 +37,14 @@ def test_plot_command(tmp_path, capsys):
     main(["run", "paper-1", "--duration", "0.1", "--out", str(tmp_path), "--quiet", "--no-plots"])
     assert main(["plot", str(tmp_path)]) == 0
     assert (tmp_path / "object_errors.png").exists()
+
+
+def test_run_takes_solver_options_and_rejects_a_malformed_one(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["run", "paper-2", "--solver", "rti", "--duration", "0.2", "--out", str(out), "--quiet"]
+    main([*args, "--no-plots", "--option", "compile=false", "--option", "max_corrections=0"])
+    meta = load_result(out).meta
+    assert meta["solver"] == "rti"
+    assert meta["solver_options"]["compile"] is False and meta["solver_options"]["max_corrections"] == 0
+    assert main([*args, "--option", "compile"]) == 2
+    assert "expected KEY=VALUE" in capsys.readouterr().err

@@ -39,6 +39,19 @@ def _progress_printer(stream=sys.stderr):
     return show
 
 
+def _solver_options(pairs: list[str]) -> dict:
+    """``--option KEY=VALUE`` pairs as solver options, each value read as YAML (true, 1e-6, ...)."""
+    import yaml
+
+    options = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--option {pair!r}: expected KEY=VALUE, e.g. --option compile=true")
+        options[key.strip()] = yaml.safe_load(value)
+    return options
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from coopmpc.analysis.metrics import compute_metrics, format_metrics
     from coopmpc.analysis.plots import plot_result
@@ -46,6 +59,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from coopmpc.simulate import simulate
 
     scenario = load_scenario(args.scenario)
+    options = _solver_options(args.option)
     out = Path(args.out or Path("runs") / scenario.name)
     print(
         f"coopmpc {__version__}: running {scenario.name} with {args.solver or scenario.controller.solver}"
@@ -58,6 +72,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         duration=args.duration,
         out_dir=out,
         progress=None if args.quiet else _progress_printer(),
+        solver_options=options,
     )
     metrics = compute_metrics(result, scenario)
     (out / "metrics.json").write_text(json.dumps(metrics.as_dict(), indent=2))
@@ -110,6 +125,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="output folder (default runs/<scenario name>)")
     p.add_argument("--solver", help="solver back-end (default: the scenario's)")
     p.add_argument("--duration", type=float, help="simulated time [s] (default: the scenario's)")
+    p.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a solver option over the scenario's controller.solver_options (repeatable), "
+        "e.g. --option compile=true",
+    )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_run)
