@@ -136,6 +136,8 @@ class GaussNewtonQP:
                 h=self.H, g=np.zeros(ocp.layout.nw), a=A, lba=self.lbg, uba=self.ubg, lbx=ocp.lbw, ubx=ocp.ubw
             )
         self.x0_rows = slice(nx, 2 * nx)  # g = [gap_0, x_0 - x(t_i), ...]
+        self.not_x0 = np.ones(ocp.layout.nw, bool)  # the entries of w other than x_0
+        self.not_x0[ocp.layout.x_index(0)] = False
 
     def hessian(self, regularization: float) -> ca.DM:
         """The QP Hessian: the cost's (Gauss-Newton) plus ``regularization`` times the identity."""
@@ -160,8 +162,7 @@ class GaussNewtonQP:
         """
         grad = np.array(grad).ravel()
         stationarity = grad + np.array(A.T @ ca.DM(lam_g)).ravel() + lam_x
-        free = np.ones(len(w), bool)
-        free[self.ocp.layout.x_index(0)] = False
+        free = self.not_x0
         lam = np.concatenate([lam_g, lam_x[free]])
         dist = np.concatenate(
             [
