@@ -1,20 +1,17 @@
 """A scenario of your own: paper-1's team with another goal and obstacle.
 
 Run with ``python examples/custom_scenario.py [--duration S]``. It starts from the
-built-in YAML (the same schema as any scenario file), changes the goal and the
-obstacle, validates the result and runs the closed loop.
+built-in scenario (``coopmpc show paper-1`` prints its YAML, the same schema as any
+scenario file), changes the goal and the obstacle with ``with_changes`` (validated
+again), lets inverse kinematics find the goal's joints (``q_des: auto``), builds the
+problem (which checks the grasps, bounds and clearances) and runs the closed loop.
 """
 
 import argparse
-from importlib import resources
 
-import numpy as np
-import yaml
-
+import coopmpc
 from coopmpc.analysis import compute_metrics, format_metrics
 from coopmpc.analysis.plots import plot_result
-from coopmpc.scenario import parse_scenario
-from coopmpc.simulate import simulate
 
 
 def main() -> None:
@@ -23,23 +20,23 @@ def main() -> None:
     parser.add_argument("--out", default="runs/custom")
     args = parser.parse_args()
 
-    data = yaml.safe_load((resources.files("coopmpc") / "scenarios" / "paper-1.yaml").read_text())
-    data["name"] = "custom"
-    data["description"] = (
-        "paper-1's team carries the bar to [6, 8] past an obstacle of radius 1.5 at [2, 3, 1]"
+    scenario = coopmpc.load_scenario("paper-1").with_changes(
+        {
+            "name": "custom",
+            "description": "paper-1's team carries the bar to [6, 8] past an obstacle of radius 1.5 at [2, 3, 1]",
+            "object_pose_des": [6.0, 8.0, 0.907106781187, 1.570796326795],
+            "agents.0.q_des": "auto",  # joints that hold the object at the goal, by inverse kinematics
+            "agents.1.q_des": "auto",
+            "obstacles.0.name": "pillar",
+            "obstacles.0.center": [2.0, 3.0, 1.0],
+            "obstacles.0.semi_axes": [1.5, 1.5, 1.5],
+            "controller.duration": args.duration,
+        }
     )
-    goal = np.array(data["object_pose0"]) + [6.0, 10.2071, 0.0, 0.0]  # a pure translation
-    data["object_pose_des"] = goal.tolist()
-    for agent in data["agents"]:
-        # a translation of the object moves every base by the same amount; the arms stay as they are
-        agent["q_des"] = (np.array(agent["q0"]) + [6.0, 10.2071, 0.0, 0.0]).tolist()
-    data["obstacles"] = [{"name": "pillar", "center": [2.0, 3.0, 1.0], "semi_axes": [1.5, 1.5, 1.5]}]
-    data["controller"]["duration"] = args.duration
-
-    scenario = parse_scenario(data, "custom")  # validates: grasps, bodies clear of the obstacle, bounds
-    result = simulate(scenario, out_dir=args.out)
-    print(format_metrics(compute_metrics(result, scenario)))
-    plot_result(result, args.out, scenario)
+    problem = coopmpc.build(scenario)  # checks grasps, bodies clear of the obstacle, bounds
+    result = coopmpc.simulate(problem, out_dir=args.out, progress=coopmpc.progress_printer())
+    print(format_metrics(compute_metrics(result)))
+    plot_result(result, args.out)
     print(f"result and plots in {args.out}/")
 
 

@@ -4,10 +4,12 @@ Run with ``python examples/realtime_loop.py [--scenario paper-1] [--duration S]`
 Everything symbolic (the model, the OCP, the compiled linearisation) is built once,
 before the loop; each tick only measures the state, calls ``Controller.step`` and
 applies the input. Here the plant simulation stands in for the robot and its state
-estimator. The loop reports the rti back-end's two phases (preparation: the
-linearisation at the shifted plan, which a robot can run before the measurement
-arrives; feedback: the QP with the measurement) and every tick whose computation
-missed the sampling period.
+estimator. Half way through, the operator sends a second goal (``set_goal``) and the
+obstacle is seen somewhere else (``set_obstacles``): both are runtime parameters of the
+compiled code, so nothing is rebuilt or compiled and the loop keeps its timing. The
+loop reports the rti back-end's two phases (preparation: the linearisation at the
+shifted plan, which a robot can run before the measurement arrives; feedback: the QP
+with the measurement) and every tick whose computation missed the sampling period.
 """
 
 import argparse
@@ -15,35 +17,60 @@ import time
 
 import numpy as np
 
-from coopmpc import load_scenario
+import coopmpc
 from coopmpc.controller import Controller
-from coopmpc.ocp import OptimalControlProblem
-from coopmpc.simulate import Plant
+from coopmpc.simulation import Plant
 from coopmpc.solvers import make_backend
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="paper-1")
-    parser.add_argument("--duration", type=float, default=30.0)
+    parser.add_argument("--duration", type=float, default=60.0)
+    parser.add_argument(
+        "--second-goal",
+        type=float,
+        nargs="+",
+        default=[8.0, 6.0],
+        help="x y of the object's second goal (its other coordinates kept)",
+    )
+    parser.add_argument(
+        "--obstacle-shift",
+        type=float,
+        nargs=3,
+        default=[0.0, -1.0, 0.0],
+        help="where the first obstacle is seen to have moved at the same time [m]",
+    )
     args = parser.parse_args()
 
-    scenario = load_scenario(args.scenario)
-    h = scenario.controller.h
+    problem = coopmpc.build(coopmpc.load_scenario(args.scenario))
+    h = problem.config.h
     built = time.perf_counter()
-    ocp = OptimalControlProblem(scenario)  # once: model, transcription, constraints
+    ocp = problem.ocp()  # once: model, transcription, constraints
     backend = make_backend("rti", ocp)  # once: generated C, compiled or loaded from the cache
     controller = Controller(ocp, backend)
-    robot = Plant(scenario.system)  # stands in for the robot and its state estimate
-    print(f"{scenario.name}: built in {time.perf_counter() - built:.1f} s, sampling period {1e3 * h:.0f} ms")
+    robot = Plant(problem.system)  # stands in for the robot and its state estimate
+    print(f"{problem.name}: built in {time.perf_counter() - built:.1f} s, sampling period {1e3 * h:.0f} ms")
 
-    x = scenario.x0()
-    prep, feedback, missed, fallbacks = [], [], 0, 0
-    for k in range(int(round(args.duration / h))):
+    x = problem.x0.copy()
+    ticks = int(round(args.duration / h))
+    prep, feedback, tick_times, missed, fallbacks = [], [], [], 0, 0
+    for k in range(ticks):
         tick = time.perf_counter()
+        if k == ticks // 2:  # a new goal and a moved obstacle, taking effect at this tick
+            goal = ocp.x_des[: problem.system.m].copy()
+            goal[: len(args.second_goal)] = args.second_goal
+            controller.set_goal(goal)
+            if problem.obstacle_names:
+                centers = problem.situation.obstacle_center.copy()
+                centers[0] += args.obstacle_shift
+                controller.set_obstacles(centers=centers)
+            changed = time.perf_counter() - tick
+            print(f"t = {k * h:.1f} s: new goal {np.round(goal, 3).tolist()} (set in {1e3 * changed:.1f} ms)")
         info = controller.step(x)  # measure -> solve -> input
-        if time.perf_counter() - tick > h:
-            missed += 1
+        elapsed = time.perf_counter() - tick
+        tick_times.append(elapsed)
+        missed += elapsed > h
         fallbacks += info.fallback
         if k > 0:  # the first call converges fully (an initialisation)
             prep.append(backend.last_preparation_time)
@@ -51,10 +78,13 @@ def main() -> None:
         _, xs = robot.step(x, info.u, k * h, h)  # apply u over one period
         x = xs[-1]
 
-    error = np.abs(x[: scenario.system.m] - np.asarray(scenario.object_pose_des))
-    print(f"ticks {k + 1}, missed deadlines {missed}, fallbacks {fallbacks}")
+    error = np.abs(x[: problem.system.m] - ocp.x_des[: problem.system.m])
+    print(f"ticks {ticks}, missed deadlines {missed}, fallbacks {fallbacks}")
     print(f"median preparation {1e3 * np.median(prep):.2f} ms, feedback {1e3 * np.median(feedback):.2f} ms")
-    print(f"largest object pose error after {args.duration:.0f} s: {error.max():.2e} (m or rad)")
+    print(f"longest tick {1e3 * max(tick_times):.1f} ms (deadline {1e3 * h:.0f} ms)")
+    print(
+        f"largest object pose error to the current goal after {args.duration:.0f} s: {error.max():.2e} (m or rad)"
+    )
 
 
 if __name__ == "__main__":

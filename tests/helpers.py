@@ -39,8 +39,51 @@ def consistent_state(scenario, rng: np.random.Generator, pose_step: float = 0.1,
     """
     system = scenario.system
     m = system.m
-    x0 = scenario.x0()
+    x0 = scenario.x0
     x_O = np.asarray(scenario.object_pose0, float) + rng.uniform(-pose_step, pose_step, m)
     q, residual = system.inverse_kinematics(x_O, x0[2 * m :])
     v_O = rng.uniform(-speed, speed, m)
     return system.state(x_O, v_O, q), residual
+
+
+class Case:
+    """A scenario (its data) together with the problem built from it, as the tests use both.
+
+    ``case.system``, ``case.x0``, ``case.x_des``, ``case.state_set`` and ``case.ocp()`` come from
+    the built :class:`coopmpc.Problem`; every other attribute is the scenario's field.
+    """
+
+    def __init__(self, scenario) -> None:
+        from coopmpc import build
+
+        self.scenario = scenario
+        self.problem = build(scenario)
+        self.system = self.problem.system
+        self.x0 = self.problem.x0
+        self.x_des = self.problem.x_des
+        self.state_set = self.problem.state_set
+
+    def ocp(self):
+        return self.problem.ocp()
+
+    def __getattr__(self, name: str):
+        return getattr(self.__dict__["scenario"], name)
+
+
+def case(name: str) -> Case:
+    """A built-in scenario, loaded and built."""
+    from coopmpc import load_scenario
+
+    return Case(load_scenario(name))
+
+
+def missing(what: str) -> None:
+    """A test dependency is missing: skip here, but fail in CI (``CI`` set), where the
+    test extras are installed and a skip would hide that a check never ran."""
+    import os
+
+    import pytest
+
+    if os.environ.get("CI", "").lower() not in ("", "0", "false"):
+        pytest.fail(f"{what} (CI installs the test extras: pip install -e '.[test]')")
+    pytest.skip(what)

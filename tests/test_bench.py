@@ -4,17 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import Case
 
 from coopmpc.bench import COLUMNS, format_table, team_scenario
 
 
 @pytest.mark.parametrize("n", [2, 5, 8])
 def test_generated_teams_are_valid_and_holdable(n):
-    sc = team_scenario(n)  # parse_scenario validates grasps, clearances, bounds
+    sc = Case(team_scenario(n))  # building validates grasps, clearances, bounds
     assert len(sc.agents) == n and sc.system.nx == 8 + 4 * n
-    u = sc.system.holding_wrench(sc.x0())
+    u = sc.system.holding_wrench(sc.x0)
     assert np.abs(u).max() <= 5.0  # at most half the input bound, as the paper scenarios
-    r = np.array(sc.system.grasp_residual(sc.x_des()))
+    r = np.array(sc.system.grasp_residual(sc.x_des))
     assert np.abs(r).max() < 1e-9
 
 

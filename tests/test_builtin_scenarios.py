@@ -14,12 +14,12 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
-from helpers import assert_skew, assert_spd, consistent_state, time_derivative
+from helpers import Case, assert_skew, assert_spd, consistent_state, missing, time_derivative
 
+from coopmpc import simulate
 from coopmpc.analysis.metrics import compute_metrics
 from coopmpc.robots import resolve_urdf
 from coopmpc.scenario import load_scenario
-from coopmpc.simulate import simulate
 
 NEW = ["ground-4-3d", "aerial-2-bar", "tiago-3-table"]
 URDFS = {
@@ -34,8 +34,8 @@ def scenario(request):
         try:
             resolve_urdf(URDFS[request.param], Path.cwd())
         except FileNotFoundError:
-            pytest.skip("example-robot-data is not installed (pip install coopmpc[robots])")
-    return load_scenario(request.param)
+            missing("example-robot-data is not installed (pip install coopmpc[robots])")
+    return Case(load_scenario(request.param))
 
 
 def test_scenario_is_six_dof_and_described(scenario):
@@ -62,7 +62,7 @@ def test_coupled_model_physics(scenario, rng):
             ca.jtimes(sy.grasp_residual(x), x, f),
         ],
     )
-    u_max = np.concatenate([a.bounds.u_max for a in scenario.agents])
+    u_max = scenario.problem.situation.limits.u_max
     for _ in range(3):
         xs, residual = consistent_state(scenario, rng, pose_step=0.05)
         assert residual < 1e-10
@@ -75,9 +75,9 @@ def test_coupled_model_physics(scenario, rng):
 
 
 def test_short_closed_loop_keeps_every_constraint(scenario, tmp_path):
-    result = simulate(scenario, duration=3 * scenario.controller.h, out_dir=tmp_path)
+    result = simulate(scenario.problem, duration=3 * scenario.controller.h, out_dir=tmp_path)
     assert result.meta["complete"]
-    m = compute_metrics(result, scenario)
+    m = compute_metrics(result)
     assert m.violation_points == 0, m.violations
     assert m.u_bound_violations == 0
     assert m.fallbacks == 0

@@ -5,15 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from helpers import case
+
 from coopmpc.controller import Controller
-from coopmpc.ocp import OptimalControlProblem
-from coopmpc.scenario import load_scenario
 from coopmpc.solvers import Solution, make_backend
+
+X0 = case("paper-1").x0
 
 
 @pytest.fixture(scope="module")
 def ocp():
-    return OptimalControlProblem(load_scenario("paper-1"))
+    return case("paper-1").ocp()
 
 
 class ScriptedBackend:
@@ -40,7 +42,7 @@ class ScriptedBackend:
 def test_failed_solve_applies_the_shifted_previous_plan(ocp):
     backend = ScriptedBackend(ocp, fail_on={2, 3})
     ctrl = Controller(ocp, backend)
-    x = ocp.scenario.x0()
+    x = X0
     first = ctrl.step(x)
     assert first.success and not first.fallback
     _, U = ocp.layout.unpack(ctrl.plan)
@@ -55,7 +57,7 @@ def test_failed_solve_applies_the_shifted_previous_plan(ocp):
 def test_fallback_switches_to_the_terminal_controller_once_the_plan_is_exhausted(ocp):
     backend = ScriptedBackend(ocp, fail_on=set(range(2, 10)))
     ctrl = Controller(ocp, backend)
-    x = ocp.scenario.x0()
+    x = X0
     ctrl.step(x)
     _, U = ocp.layout.unpack(ctrl.plan)
     infos = [ctrl.step(x) for _ in range(6)]
@@ -72,7 +74,7 @@ def test_terminal_controller_is_the_holding_wrench_at_the_goal(ocp):
 def test_non_finite_solution_is_never_applied(ocp):
     backend = ScriptedBackend(ocp, nan_on={1})
     ctrl = Controller(ocp, backend)
-    info = ctrl.step(ocp.scenario.x0())
+    info = ctrl.step(X0)
     assert info.fallback and np.all(np.isfinite(info.u))
     lo, hi = ocp.lbw[ocp.layout.u_index(0)], ocp.ubw[ocp.layout.u_index(0)]
     assert np.all(info.u >= lo) and np.all(info.u <= hi)
@@ -81,7 +83,7 @@ def test_non_finite_solution_is_never_applied(ocp):
 def test_warm_start_is_the_shifted_solution(ocp):
     backend = ScriptedBackend(ocp)
     ctrl = Controller(ocp, backend)
-    x = ocp.scenario.x0()
+    x = X0
     ctrl.step(x)
     plan = ctrl.plan.copy()
     ctrl.step(x)

@@ -21,6 +21,7 @@ def test_realtime_loop_runs_and_reports_its_phases(tmp_path):
     out = run_example("realtime_loop.py", "--duration", "1.0", cwd=tmp_path)
     assert "ticks 10" in out and "fallbacks 0" in out
     assert "median preparation" in out and "feedback" in out
+    assert "new goal" in out
 
 
 def test_custom_scenario_runs(tmp_path):

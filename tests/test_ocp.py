@@ -7,21 +7,22 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from helpers import case
+
 from coopmpc.constraints import COLLISION_KINDS
-from coopmpc.ocp import OptimalControlProblem, linearisation, minimal_coordinates, rk4_step
-from coopmpc.scenario import load_scenario
-from coopmpc.simulate import Plant
+from coopmpc.ocp import linearisation, minimal_coordinates, rk4_step
+from coopmpc.simulation import Plant
 from coopmpc.solvers import make_backend
 
 
 @pytest.fixture(scope="module")
 def scenario():
-    return load_scenario("paper-1")
+    return case("paper-1")
 
 
 @pytest.fixture(scope="module")
 def ocp(scenario):
-    return OptimalControlProblem(scenario)
+    return scenario.ocp()
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +31,7 @@ def backend(ocp):
 
 
 def moving_state(scenario):
-    x = scenario.x0().copy()
+    x = scenario.x0.copy()
     x[4:8] = [0.4, 0.3, 0.05, 0.1]
     return x
 
@@ -62,14 +63,15 @@ def test_interval_constraints_are_the_path_constraints_where_the_plant_goes(scen
     system = scenario.system
     x = moving_state(scenario)
     u = system.holding_wrench(x) + np.array([3, 2, 1, 0.3, 3, 2, -1, 0.2])
-    c, lower, upper = ocp.interval_constraints(0.01)
-    values = np.array(c(x, u)).ravel()
+    c = ocp.interval_constraints()
+    lower, upper = ocp.interval_bounds(0.01)
+    values = np.array(c(x, u, ocp.parameters(x))).ravel()
     n, substeps = len(ocp.state_set.names), scenario.controller.rk_substeps
     assert len(values) == n * substeps and ocp.torque_set is None  # paper-1: box inputs
     plant = Plant(system, rtol=1e-12, atol=1e-12, record=substeps)
     _, xs = plant.step(x, u, 0.0, scenario.controller.h)
     for j in range(substeps):
-        expected = np.array(ocp.state_set.function(xs[j])).ravel()
+        expected = ocp.state_set(xs[j])
         np.testing.assert_allclose(values[j * n : (j + 1) * n], expected, atol=1e-4)  # RK4, 2 x 50 ms
     lo, hi = ocp.state_set.tightened(0.01)
     np.testing.assert_array_equal(lower, np.tile(lo, substeps))
@@ -79,7 +81,7 @@ def test_interval_constraints_are_the_path_constraints_where_the_plant_goes(scen
 
 def test_minimal_coordinates_are_tangent_to_the_grasp_constraint(scenario):
     system = scenario.system
-    x_des = scenario.x_des()
+    x_des = scenario.x_des
     T = minimal_coordinates(system, x_des)
     R = ca.Function("dr", [system.x_sym], [ca.jacobian(system.grasp_residual(system.x_sym), system.x_sym)])
     np.testing.assert_allclose(np.array(R(x_des)) @ T, 0, atol=1e-9)
@@ -112,7 +114,7 @@ def test_riccati_weight_solves_the_riccati_equation_and_stabilises(scenario, ocp
 
 def test_holding_wrench_balances_gravity(scenario):
     system = scenario.system
-    x = scenario.x_des()
+    x = scenario.x_des
     u = system.holding_wrench(x)
     np.testing.assert_allclose(np.array(system.f(x, u)).ravel(), 0, atol=1e-10)
 
@@ -127,8 +129,7 @@ def test_at_the_goal_the_optimum_is_to_hold_still(ocp, backend):
 
 def test_the_paper_cost_is_not_zero_at_the_goal():
     """With u^T R u (paper-1-as-printed) holding still at the goal is not optimal: it trades sag for input."""
-    sc = load_scenario("paper-1-as-printed")
-    ocp = OptimalControlProblem(sc)
+    ocp = case("paper-1-as-printed").ocp()
     sol = make_backend("ipopt", ocp).solve(ocp.x_des, ocp.initial_guess(ocp.x_des), None)
     assert sol.success
     assert sol.objective > 1e-2
@@ -149,7 +150,7 @@ def test_solution_satisfies_every_constraint_and_the_barrier(scenario, ocp, back
     cs = ocp.state_set
     rows = np.array([k in COLLISION_KINDS for k in cs.kinds])
     gamma = scenario.controller.collision_decay
-    h = np.array([np.array(cs.function(x)).ravel()[rows] for x in X])
+    h = np.array([cs(x)[rows] for x in X])
     assert np.all(h[1:] >= (1 - gamma) * h[:-1] - 1e-7)
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
-from helpers import assert_skew, assert_spd, time_derivative
+from helpers import assert_skew, assert_spd, missing, time_derivative
 from scipy.spatial.transform import Rotation
 
 from coopmpc.geometry import euler_rate_jacobian, euler_to_rotation, skew
@@ -408,10 +408,13 @@ ROBOTS = [
 @pytest.mark.parametrize("relative, root, tip, n_joints", ROBOTS)
 def test_against_pinocchio(relative, root, tip, n_joints):
     """FK of the tip, 6xn Jacobian (LOCAL_WORLD_ALIGNED), crba, gravity and Coriolis, to 1e-9."""
-    pin = pytest.importorskip("pinocchio", reason="Pinocchio (pip package 'pin') is not installed")
+    try:
+        import pinocchio as pin
+    except ImportError:
+        missing("Pinocchio (pip package 'pin') is not installed")
     path = find_urdf(relative)
     if path is None:
-        pytest.skip(f"example-robot-data's {relative} not found in {[str(d) for d in robot_model_dirs()]}")
+        missing(f"example-robot-data's {relative} not found in {[str(d) for d in robot_model_dirs()]}")
     chain = Chain(tuple(urdf_joints(path, root, tip)))
     assert chain.nq == n_joints
     ours = Model(chain)
@@ -473,6 +476,6 @@ def test_against_pinocchio(relative, root, tip, n_joints):
 def test_urdf_joints_rejects_a_tip_not_below_the_root():
     path = find_urdf("ur_description/urdf/ur5_robot.urdf")
     if path is None:
-        pytest.skip("example-robot-data's UR5 URDF not found")
+        missing("example-robot-data's UR5 URDF not found")
     with pytest.raises(ValueError, match="not below"):
         urdf_joints(path, "wrist_1_link", "shoulder_link")

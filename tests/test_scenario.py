@@ -12,8 +12,9 @@ from importlib import resources
 import numpy as np
 import pytest
 import yaml
-from helpers import PI
+from helpers import PI, Case, case
 
+from coopmpc import build
 from coopmpc.scenario import ScenarioError, builtin_scenarios, load_scenario, parse_scenario
 
 
@@ -40,13 +41,13 @@ def data(paper1_data) -> dict:
 
 @pytest.fixture(scope="module")
 def paper1():
-    return load_scenario("paper-1")
+    return case("paper-1")
 
 
 def rejection(data: dict) -> str:
-    """The message of the ScenarioError that parsing ``data`` must raise."""
+    """The message of the ScenarioError that parsing and building ``data`` must raise."""
     with pytest.raises(ScenarioError) as info:
-        parse_scenario(data)
+        build(parse_scenario(data))
     return str(info.value)
 
 
@@ -57,27 +58,29 @@ def test_builtin_scenarios_are_listed_and_load():
     names = builtin_scenarios()
     assert {"paper-1", "paper-2", "paper-1-as-printed"} <= set(names)
     for name in names:
-        s = load_scenario(name)
+        s = load_scenario(name)  # the schema alone: works without the robot models too
         assert s.name == name
-        assert s.x0().shape == (s.system.nx,) and s.x_des().shape == (s.system.nx,)
+    for name in ("paper-1", "paper-2", "paper-1-as-printed", "ground-4-3d"):
+        p = build(load_scenario(name))
+        assert p.x0.shape == (p.system.nx,) and p.x_des.shape == (p.system.nx,)
 
 
 def test_unmodified_data_parses(data):
-    s = parse_scenario(data)
+    s = build(parse_scenario(data))
     assert s.system.nx == 16 and s.system.nu == 8  # x in R^16, u in R^8 (paper, scenario 1)
 
 
 def test_load_by_path(tmp_path, paper1_data):
     path = tmp_path / "copy.yaml"
     path.write_text(yaml.safe_dump(paper1_data))
-    s = load_scenario(path)
-    np.testing.assert_allclose(s.x0(), load_scenario("paper-1").x0())
+    s = Case(load_scenario(path))
+    np.testing.assert_allclose(s.x0, case("paper-1").x0)
 
 
 def test_paper_settings_scenario_1():
     """h = 0.1 s, T_p = 0.3 s, 80 s, Q = 10 I_16, R = 2 I_8, |u_ij| <= 10, sphere [5, 5, 1] radius 2."""
     for name in ("paper-1", "paper-1-as-printed"):
-        s = load_scenario(name)
+        s = case(name)
         c = s.controller
         assert (c.h, c.horizon, c.duration) == (0.1, 0.3, 80)
         assert c.weights.Q == 10 and c.weights.R == 2
@@ -92,7 +95,7 @@ def test_paper_settings_scenario_1():
 
 def test_paper_settings_scenario_2():
     """h = 0.1 s, T_p = 0.5 s, 100 s, Q = 0.5 I_20, R = 0.5 I_12, no obstacle."""
-    s = load_scenario("paper-2")
+    s = case("paper-2")
     c = s.controller
     assert (c.h, c.horizon, c.duration) == (0.1, 0.5, 100)
     assert c.weights.Q == 0.5 and c.weights.R == 0.5
@@ -329,4 +332,4 @@ def test_grasp_turned_by_half_a_turn_is_rejected(paper1_data):
     data["agents"][0]["grasp"]["euler"] = eu
     expected = r"agents\[0\] \(agent1\)\.q0: the initial state is not consistent"
     with pytest.raises(ScenarioError, match=expected):
-        parse_scenario(data)
+        build(parse_scenario(data))

@@ -7,22 +7,23 @@ import json
 import numpy as np
 import pytest
 
-from coopmpc import load_result
-from coopmpc.scenario import load_scenario
-from coopmpc.simulate import Plant, simulate
+from helpers import case
+
+from coopmpc import load_result, simulate
+from coopmpc.simulation import Plant
 
 RECORD = 10
 
 
 @pytest.fixture(scope="module")
 def scenario():
-    return load_scenario("paper-1")
+    return case("paper-1")
 
 
 @pytest.fixture(scope="module")
 def short_run(scenario, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    result = simulate(scenario, duration=0.5, out_dir=out)
+    result = simulate(scenario.problem, duration=0.5, out_dir=out)
     return result, out
 
 
@@ -46,8 +47,12 @@ def test_result_file_layout(short_run, scenario):
         "fallback": (S,),
         "body_center": (K, 3, 3),
         "body_shape": (K, 3, 3, 3),
-        "obstacle_center": (1, 3),
-        "obstacle_shape": (1, 3, 3),
+        "obstacle_center": (K, 1, 3),
+        "obstacle_shape": (K, 1, 3, 3),
+        "constraint": (K, len(scenario.state_set.names)),
+        "det_JJt": (K, 2),
+        "qdot": (K, system.nq),
+        "x_des": (S, system.nx),
     }
     for name, shape in shapes.items():
         assert getattr(loaded, name).shape == shape, name
@@ -87,7 +92,7 @@ def test_plant_keeps_the_grasp_rigid_and_inputs_in_bounds(short_run, scenario):
 def test_plant_is_independent_of_the_prediction_model(scenario):
     """The plant is adaptive and accurate: halving its tolerance changes nothing visible."""
     system = scenario.system
-    x = scenario.x0().copy()
+    x = scenario.x0.copy()
     x[4:8] = [0.5, 0.5, 0.0, 0.2]
     u = system.holding_wrench(x) + 2.0
     _, a = Plant(system).step(x, u, 0.0, 0.1)
@@ -100,7 +105,7 @@ def test_interrupted_run_leaves_a_valid_incomplete_result(scenario, tmp_path):
         if p.step == 3:
             raise KeyboardInterrupt
 
-    result = simulate(scenario, duration=1.0, out_dir=tmp_path, progress=interrupt)
+    result = simulate(scenario.problem, duration=1.0, out_dir=tmp_path, progress=interrupt)
     loaded = load_result(tmp_path)
     assert not loaded.complete and loaded.meta["status"] == "interrupted"
     assert len(loaded.t_sample) == 3 and len(loaded.t) == 1 + 3 * RECORD
@@ -118,7 +123,7 @@ def test_failing_run_leaves_a_valid_incomplete_result(scenario, tmp_path, monkey
         return original(self, x, u, t0, h)
 
     monkeypatch.setattr(Plant, "step", flaky)
-    simulate(scenario, duration=1.0, out_dir=tmp_path)
+    simulate(scenario.problem, duration=1.0, out_dir=tmp_path)
     loaded = load_result(tmp_path)
     assert not loaded.complete
     assert loaded.meta["status"].startswith("failed: RuntimeError")

@@ -7,10 +7,10 @@ import warnings
 import numpy as np
 import pytest
 
+from helpers import case
+
 from coopmpc import codegen
-from coopmpc.ocp import OptimalControlProblem
-from coopmpc.scenario import load_scenario
-from coopmpc.simulate import Plant
+from coopmpc.simulation import Plant
 from coopmpc.solvers import BACKENDS, make_backend
 
 
@@ -18,15 +18,15 @@ def near_goal(scenario):
     """A consistent state 0.3 m and 0.05 rad from the goal, at rest: a small problem."""
     s = scenario.system
     x_O = np.array(scenario.object_pose_des) + np.array([-0.3, 0.2, 0.02, 0.05])
-    q, residual = s.inverse_kinematics(x_O, scenario.x_des()[2 * s.m :])
+    q, residual = s.inverse_kinematics(x_O, scenario.x_des[2 * s.m :])
     assert residual < 1e-10
     return s.state(x_O, np.zeros(s.m), q)
 
 
 @pytest.fixture(scope="module", params=["paper-1", "paper-2"])
 def problem(request):
-    sc = load_scenario(request.param)
-    ocp = OptimalControlProblem(sc)
+    sc = case(request.param)
+    ocp = sc.ocp()
     x0 = near_goal(sc)
     reference = make_backend("ipopt", ocp).solve(x0, ocp.initial_guess(x0), None)
     assert reference.success
@@ -57,8 +57,9 @@ def test_rti_reports_the_constraint_violation_of_its_iterate(problem):
     assert "violation" in sol.status
     assert rti.last_feedback_time > 0 and rti.last_preparation_time > 0
     # the input it returns is admissible over the first interval on the nonlinear model
-    c, lower, upper = ocp.interval_constraints(0.5 * sc.controller.backoff)
-    values = np.array(c(x1, ocp.layout.unpack(sol.w)[1][0])).ravel()
+    c = ocp.interval_constraints()
+    lower, upper = ocp.interval_bounds(0.5 * sc.controller.backoff)
+    values = np.array(c(x1, ocp.layout.unpack(sol.w)[1][0], ocp.parameters(x1))).ravel()
     assert np.all((values >= lower) & (values <= upper))
 
 
@@ -86,8 +87,8 @@ def test_rti_fails_honestly_when_its_iterate_is_far_from_feasible(problem):
 def test_compiled_back_end_matches_the_virtual_machine(tmp_path, monkeypatch):
     """ipopt with its oracles compiled to C (cached in tmp_path) gives the same solution."""
     monkeypatch.setenv("COOPMPC_CACHE", str(tmp_path))
-    sc = load_scenario("paper-2")
-    ocp = OptimalControlProblem(sc)
+    sc = case("paper-2")
+    ocp = sc.ocp()
     x0 = near_goal(sc)
     vm = make_backend("ipopt", ocp, {"compile": False}).solve(x0, ocp.initial_guess(x0), None)
     compiled = make_backend("ipopt", ocp, {"compile": True}, None)
@@ -99,8 +100,8 @@ def test_compiled_back_end_matches_the_virtual_machine(tmp_path, monkeypatch):
 def test_missing_compiler_warns_and_still_solves(monkeypatch, tmp_path):
     monkeypatch.setenv("COOPMPC_CACHE", str(tmp_path))
     monkeypatch.setattr(codegen, "find_compiler", lambda: None)
-    sc = load_scenario("paper-2")
-    ocp = OptimalControlProblem(sc)
+    sc = case("paper-2")
+    ocp = sc.ocp()
     x0 = near_goal(sc)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -126,10 +127,10 @@ def test_sqp_converges_where_the_gauss_newton_steps_alone_stall():
     of about 4e3, is left out of the Gauss-Newton Hessian, and full steps were rejected by the
     merit function for 50 iterations. The Levenberg-Marquardt term that grows on each rejected
     step (and shrinks on each full one) lets sqp reach ipopt's solution."""
-    sc = load_scenario("paper-1")
-    ocp = OptimalControlProblem(sc)
+    sc = case("paper-1")
+    ocp = sc.ocp()
     ipopt = make_backend("ipopt", ocp)
-    x0 = sc.x0()
+    x0 = sc.x0
     first = ipopt.solve(x0, ocp.initial_guess(x0), None)
     _, xs = Plant(sc.system).step(x0, ocp.layout.unpack(first.w)[1][0], 0.0, sc.controller.h)
     x1 = xs[-1]

@@ -16,12 +16,11 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
-from helpers import L1, L2, PI, SHOULDER, assert_skew, assert_spd, consistent_state, time_derivative
+from helpers import L1, L2, PI, SHOULDER, assert_skew, assert_spd, case, consistent_state, time_derivative
 from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation
 
 from coopmpc.object import object_dynamics
-from coopmpc.scenario import load_scenario
 
 # The states printed in the paper's section "Simulation Results".
 PRINTED = {
@@ -58,7 +57,7 @@ def rx(a: float) -> np.ndarray:
 @pytest.fixture(scope="module")
 def scenarios() -> dict:
     """Each built-in scenario, loaded (and its System built) once for this module."""
-    return {name: load_scenario(name) for name in ("paper-1", "paper-2", "paper-1-as-printed")}
+    return {name: case(name) for name in ("paper-1", "paper-2", "paper-1-as-printed")}
 
 
 @pytest.fixture(scope="module", params=["paper-1", "paper-2"])
@@ -146,7 +145,7 @@ def test_scenario_files_hold_the_printed_states(scenarios, name):
         np.testing.assert_allclose(a.q0, q0, atol=PAPER_TOL)
         np.testing.assert_allclose(a.q_des, q_des, atol=PAPER_TOL)
     # the built-in states satisfy the grasps to round-off
-    for x in (s.x0(), s.x_des()):
+    for x in (s.x0, s.x_des):
         assert np.abs(np.array(s.system.grasp_residual(x))).max() < 1e-9
 
 
@@ -355,7 +354,7 @@ def test_f_solves_the_papers_coupled_dynamics(scenario, rng):
 def test_holding_wrench_is_an_equilibrium_input(scenario):
     """u_des = holding_wrench(x) balances gravity: G^T u = g~ and f(x_rest, u_des) = 0."""
     sy = scenario.system
-    for x in (scenario.x0(), scenario.x_des()):
+    for x in (scenario.x0, scenario.x_des):
         u = sy.holding_wrench(x)
         _, _, g_t, G, _ = (np.array(v) for v in sy.coupled(x))
         np.testing.assert_allclose(G.T @ u, g_t.ravel(), atol=1e-10)
@@ -373,7 +372,7 @@ def test_free_motion_keeps_the_grasp_rigid(scenario):
     and the arms, integrated separately (x_O from f_1, q from f_3), stay rigidly attached."""
     sy = scenario.system
     m = sy.m
-    x0 = scenario.x0()
+    x0 = scenario.x0.copy()
     u = sy.holding_wrench(x0)
     x0[m : 2 * m] = [0.02, 0.01, 0.01, 0.02]  # moves the bases and, through z and phi, the arms
 
@@ -387,7 +386,7 @@ def test_free_motion_keeps_the_grasp_rigid(scenario):
         t_eval=np.linspace(0.0, 10.0, 201),
     )
     assert sol.success, sol.message
-    det_min = min(a.det_min for a in scenario.agents)
+    det_min = min(scenario.problem.situation.limits.det_min)
 
     def relative_poses(x):
         p_O, eta = (np.array(t).ravel() for t in sy.full_pose(ca.DM(x[:m])))

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from coopmpc import Problem, build, simulate
 from coopmpc.analysis.metrics import compute_metrics
 from coopmpc.scenario import Scenario, load_scenario, parse_scenario
-from coopmpc.simulate import simulate
 from coopmpc.solvers import compile_by_default
 
 COLUMNS = (
@@ -39,13 +39,6 @@ COLUMNS = (
 )
 
 
-def with_controller(scenario: Scenario, **settings: object) -> Scenario:
-    """The scenario with some controller settings replaced (validated again)."""
-    data = scenario.model_dump()
-    data["controller"].update(settings)
-    return parse_scenario(data, f"{scenario.name} with {settings}")
-
-
 def run_benchmark(
     scenarios: list[str],
     solvers: list[str],
@@ -61,12 +54,17 @@ def run_benchmark(
     rows = []
     for name in scenarios:
         loaded = load_scenario(name)
-        variants = [loaded] if not collisions else [with_controller(loaded, collision=c) for c in collisions]
+        variants = (
+            [loaded]
+            if not collisions
+            else [loaded.with_changes({"controller.collision": c}) for c in collisions]
+        )
         for sc in variants:
             collision = sc.controller.collision
+            problem = build(sc)  # once, shared by the back-ends
             for solver in solvers:
                 out = out_dir / f"{name}-{collision}-{solver}" if out_dir else None
-                rows.append(_measure(sc, name, solver, duration, out))
+                rows.append(_measure(problem, name, collision, solver, duration, out))
     for row in rows:
         ref = [
             r
@@ -79,15 +77,17 @@ def run_benchmark(
     return rows
 
 
-def _measure(sc: Scenario, name: str, solver: str, duration: float | None, out: Path | None) -> dict:
+def _measure(
+    problem: Problem, name: str, collision: str, solver: str, duration: float | None, out: Path | None
+) -> dict:
     """One closed loop and its row of the table."""
-    result = simulate(sc, solver=solver, duration=duration, out_dir=out)
-    m = compute_metrics(result, sc)
-    sim_time = len(result.t_sample) * sc.controller.h
+    result = simulate(problem, solver=solver, duration=duration, out_dir=out)
+    m = compute_metrics(result)
+    sim_time = len(result.t_sample) * problem.config.h
     loop_wall = result.meta["wall_time"] - result.meta["build_time"]
     return {
         "scenario": name,
-        "collision": sc.controller.collision,
+        "collision": collision,
         "solver": solver,
         "median ms": 1e3 * m.solve_time_median,
         "p95 ms": 1e3 * m.solve_time_p95,
@@ -208,8 +208,9 @@ def scaling_study(
     variants = [("agents", n, team_scenario(n)) for n in agents]
     variants += [("horizon", n, team_scenario(3, n)) for n in horizons]
     for study, value, sc in variants:
+        problem = build(sc)  # once, shared by the back-ends
         for solver in solvers:
-            result = simulate(sc, solver=solver, duration=steps * sc.controller.h)
+            result = simulate(problem, solver=solver, duration=steps * sc.controller.h)
             st = result.solve_time[1:] if len(result.solve_time) > 1 else result.solve_time
             rows.append(
                 {
@@ -218,7 +219,7 @@ def scaling_study(
                     "solver": solver,
                     "median ms": 1e3 * float(np.median(st)),
                     "fallbacks": int(np.sum(result.fallback)),
-                    "nx": sc.system.nx,
+                    "nx": len(result.meta["state_names"]),
                     "real-time x": sc.controller.h / float(np.median(st)),
                 }
             )

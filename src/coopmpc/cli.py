@@ -1,4 +1,4 @@
-"""The ``coopmpc`` command: run, list, plot and check scenarios.
+"""The ``coopmpc`` command: run, list, show, plot and check scenarios.
 
 Exit codes: 0 success; 1 the run finished but a constraint was violated, a
 fallback happened, or it did not converge (or it was incomplete); 2 bad input.
@@ -9,34 +9,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 from coopmpc import __version__
-
-
-def _progress_printer(stream=sys.stderr):
-    start = time.perf_counter()
-    is_tty = stream.isatty()
-
-    def show(p) -> None:
-        width = 30
-        done = int(width * p.step / p.steps)
-        bar = "#" * done + "-" * (width - done)
-        line = (
-            f"[{bar}] step {p.step}/{p.steps}  t = {p.t:6.1f} s  solve {1e3 * p.info.solve_time:6.1f} ms"
-            f"  |e_pose| = {p.error_norm:7.4f}  wall {time.perf_counter() - start:6.1f} s"
-            + ("  FALLBACK" if p.info.fallback else "")
-        )
-        if is_tty:
-            stream.write("\r" + line)
-            if p.step == p.steps:
-                stream.write("\n")
-        elif p.step % max(1, p.steps // 20) == 0 or p.step == p.steps or p.info.fallback:
-            stream.write(line + "\n")
-        stream.flush()
-
-    return show
 
 
 def _solver_options(pairs: list[str]) -> dict:
@@ -53,13 +28,18 @@ def _solver_options(pairs: list[str]) -> dict:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from coopmpc import build, progress_printer, simulate
     from coopmpc.analysis.metrics import compute_metrics, format_metrics
     from coopmpc.analysis.plots import plot_result
     from coopmpc.scenario import load_scenario
-    from coopmpc.simulate import simulate
+    from coopmpc.solvers import validate_options
 
     scenario = load_scenario(args.scenario)
     options = _solver_options(args.option)
+    validate_options(
+        args.solver or scenario.controller.solver, {**scenario.controller.solver_options, **options}
+    )
+    problem = build(scenario)
     out = Path(args.out or Path("runs") / scenario.name)
     print(
         f"coopmpc {__version__}: running {scenario.name} with {args.solver or scenario.controller.solver}"
@@ -67,28 +47,44 @@ def _cmd_run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     result = simulate(
-        scenario,
+        problem,
         solver=args.solver,
         duration=args.duration,
         out_dir=out,
-        progress=None if args.quiet else _progress_printer(),
+        progress=None if args.quiet else progress_printer(),
         solver_options=options,
     )
-    metrics = compute_metrics(result, scenario)
+    metrics = compute_metrics(result)
     (out / "metrics.json").write_text(json.dumps(metrics.as_dict(), indent=2))
     if not args.no_plots:
-        plot_result(result, out, scenario)
+        plot_result(result, out)
     print(format_metrics(metrics))
     print(f"result: {out / 'result.npz'}" + ("" if args.no_plots else f"; plots: {out}/*.png"))
     return 0 if metrics.ok else 1
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
+    from coopmpc.robots import resolve_urdf
     from coopmpc.scenario import builtin_scenarios, load_scenario
 
     for name in builtin_scenarios():
         sc = load_scenario(name)
-        print(f"{name:<22} {' '.join(sc.description.split())}")
+        mark = ""
+        if "robots" in sc.requires():
+            try:
+                for a in sc.agents:
+                    if a.arm.urdf:
+                        resolve_urdf(a.arm.urdf, Path.cwd())
+            except FileNotFoundError:
+                mark = " [needs the robot models: pip install 'coopmpc[robots]']"
+        print(f"{name:<22} {' '.join(sc.description.split())}{mark}")
+    return 0
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    from coopmpc.scenario import builtin_text
+
+    sys.stdout.write(builtin_text(args.name))
     return 0
 
 
@@ -104,10 +100,11 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
+    from coopmpc import build
     from coopmpc.scenario import load_scenario
 
     sc = load_scenario(args.file)
-    s = sc.system
+    s = build(sc).system
     print(
         f"{args.file}: valid scenario '{sc.name}': {s.n_agents} agents, {len(sc.obstacles)} obstacles, "
         f"state {s.nx}, input {s.nu}, horizon {sc.controller.intervals} x {sc.controller.h} s"
@@ -138,6 +135,9 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_cmd_run)
     p = sub.add_parser("list", help="list the built-in scenarios")
     p.set_defaults(func=_cmd_list)
+    p = sub.add_parser("show", help="print a built-in scenario's YAML (to start a file of your own)")
+    p.add_argument("name")
+    p.set_defaults(func=_cmd_show)
     p = sub.add_parser("plot", help="plot a result (run folder or result.npz)")
     p.add_argument("dir")
     p.add_argument("--out", help="folder for the PNG files (default: next to the result)")

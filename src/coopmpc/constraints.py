@@ -1,8 +1,13 @@
 """State and input constraints of Problem 1 as CasADi expressions (sets X, E and U).
 
 One :class:`ConstraintSet` serves the optimal control problem (at every shooting
-node), the scenario validation (initial and desired states) and the audit of a
-result (at every recorded point).
+node), the validation of a problem (initial and desired states) and the audit of a
+result (at every recorded point). Its function ``g(x, env)`` takes the obstacles as a
+runtime parameter ``env`` (:func:`obstacle_env`: each obstacle's centre and inverse
+shape matrix), so moved, resized or moving obstacles need no new code; the bounds are
+numbers (:class:`Limits`), changed without touching the function. What is fixed is
+the structure: the team, the number of obstacles, the collision formulation, and which
+joints are bounded.
 
 Collision avoidance between ellipsoids ``E(c_a, Q_a)`` and ``E(c_b, Q_b)``
 (``Q = P^-1``) has two formulations (``controller.collision``), both rows
@@ -22,19 +27,14 @@ Collision avoidance between ellipsoids ``E(c_a, Q_a)`` and ``E(c_b, Q_b)``
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from dataclasses import dataclass, replace
+from typing import Literal
 
 import casadi as ca
 import numpy as np
 
 from coopmpc.geometry import contact_function_maximum
-from coopmpc.system import CALL_DERIVATIVES
-
-if TYPE_CHECKING:
-    from coopmpc.scenario import Scenario
-    from coopmpc.system import System
-
+from coopmpc.system import CALL_DERIVATIVES, System
 
 COLLISION_KINDS = ("agent-obstacle", "object-obstacle", "agent-agent")
 CollisionMethod = Literal["exact", "conservative"]
@@ -46,7 +46,7 @@ def minkowski_outer_shape(Q_a: ca.SX, Q_b: ca.SX, ratio: float) -> ca.SX:
 
 
 def ellipsoid_separation(
-    c_a: ca.SX, Q_a: ca.SX, c_b: ca.SX, Q_b: ca.SX, ratio: float, method: CollisionMethod = "exact"
+    c_a: ca.SX, Q_a: ca.SX, c_b: ca.SX, Q_b: ca.SX, ratio: ca.SX | float, method: CollisionMethod = "exact"
 ) -> ca.SX:
     """h with h >= 0 iff (exact) or only if (conservative) the ellipsoids are disjoint (module doc)."""
     d = c_a - c_b
@@ -55,20 +55,69 @@ def ellipsoid_separation(
     return ca.dot(d, ca.solve(minkowski_outer_shape(Q_a, Q_b, ratio), d)) - 1
 
 
-def trace_ratio(Q_a: np.ndarray, Q_b: np.ndarray) -> float:
+def trace_ratio(Q_a: ca.SX | np.ndarray, Q_b: ca.SX | np.ndarray) -> ca.SX:
     """p = sqrt(tr Q_a / tr Q_b), the trace-minimising choice of the outer bound."""
-    return float(np.sqrt(np.trace(Q_a) / np.trace(Q_b)))
+    return ca.sqrt(ca.trace(Q_a) / ca.trace(Q_b))
+
+
+#: Entries of one obstacle in ``env``: centre (3), then its inverse shape matrix Q = P^-1 (9).
+OBSTACLE_ENV = 12
+
+
+def obstacle_env(centers: np.ndarray, shapes: np.ndarray) -> np.ndarray:
+    """env for obstacles with these centres (Z, 3) and shape matrices P (Z, 3, 3)."""
+    centers = np.asarray(centers, float).reshape(-1, 3)
+    shapes = np.asarray(shapes, float).reshape(-1, 3, 3)
+    return (
+        np.concatenate([np.r_[c, np.linalg.inv(P).ravel()] for c, P in zip(centers, shapes, strict=True)])
+        if len(centers)
+        else np.zeros(0)
+    )
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The numeric bounds of Problem 1, changeable at run time without a rebuild.
+
+    ``q_lower``/``q_upper``/``qdot_max`` (one per joint, inf where unbounded),
+    ``u_max`` (one per input), ``det_min`` (one per agent), ``theta_max`` and ``backoff``
+    (the OCP tightens every state bound by ``backoff * |bound|``, by ``backoff`` for a zero one).
+    """
+
+    q_lower: np.ndarray
+    q_upper: np.ndarray
+    qdot_max: np.ndarray
+    u_max: np.ndarray
+    det_min: np.ndarray
+    theta_max: float
+    backoff: float = 0.0
+
+    def changed(self, **values: object) -> Limits:
+        """A copy with some entries replaced (arrays as given, checked for their length)."""
+        for key, value in values.items():
+            old = getattr(self, key)
+            if isinstance(old, np.ndarray):
+                new = np.asarray(value, float)
+                if new.shape != old.shape:
+                    raise ValueError(f"limits.{key} needs {old.size} entries, got {new.size}")
+                values[key] = new
+        return replace(self, **values)
 
 
 @dataclass(frozen=True)
 class ConstraintSet:
-    """g(x) with lower <= g <= upper; one name and kind per entry."""
+    """g(x, env) with lower <= g <= upper; one name and kind per entry."""
 
     function: ca.Function
     lower: np.ndarray
     upper: np.ndarray
     names: list[str]
     kinds: list[str]
+    env0: np.ndarray  # the obstacles the set was built with (for calls without an env)
+
+    def __call__(self, x: np.ndarray, env: np.ndarray | None = None) -> np.ndarray:
+        """g at one state (numeric), the obstacles ``env`` (default: as built)."""
+        return np.array(self.function(x, self.env0 if env is None else env)).ravel()
 
     def tightened(self, backoff: float) -> tuple[np.ndarray, np.ndarray]:
         """Bounds moved inwards by ``backoff * |bound|`` (by ``backoff`` for a zero bound, such
@@ -86,82 +135,135 @@ class ConstraintSet:
         bad = np.nonzero((g < self.lower - tol) | (g > self.upper + tol))[0]
         return [(self.names[k], float(g[k]), float(self.lower[k]), float(self.upper[k])) for k in bad]
 
+    def with_limits(self, system: System, limits: Limits) -> ConstraintSet:
+        """The same rows with the bounds of ``limits``."""
+        lower, upper = _state_bounds(system, limits, self.names)
+        return replace(self, lower=lower, upper=upper)
 
-def collision_pairs(scenario: Scenario) -> list[tuple[str, int, int | None, int | None]]:
+
+def collision_pairs(n_agents: int, n_obstacles: int) -> list[tuple[str, int, int | None, int | None]]:
     """(kind, body a, body b, obstacle) for every constrained pair of Problem 1, items 1-3.
 
     Bodies are indexed as in :meth:`System.body_names` (agents, then the object).
     """
-    n = len(scenario.agents)
+    n = n_agents
     pairs = []
-    for z in range(len(scenario.obstacles)):
+    for z in range(n_obstacles):
         pairs += [("agent-obstacle", i, None, z) for i in range(n)]
         pairs.append(("object-obstacle", n, None, z))
     pairs += [("agent-agent", i, j, None) for i in range(n) for j in range(i + 1, n)]
     return pairs
 
 
-def pair_name(scenario: Scenario, pair: tuple[str, int, int | None, int | None]) -> str:
+def pair_name(body_names: list[str], obstacle_names: list[str], pair: tuple) -> str:
     """Readable name of a collision pair."""
-    names = [a.name for a in scenario.agents] + ["object"]
     _, a, b, z = pair
-    other = scenario.obstacles[z].name if z is not None else names[b]
-    return f"{names[a]} / {other}"
+    other = obstacle_names[z] if z is not None else body_names[b]
+    return f"{body_names[a]} / {other}"
 
 
-def state_constraints(scenario: Scenario, system: System) -> ConstraintSet:
-    """The state constraint set X of the paper, plus joint and joint-speed bounds."""
+def _theta_rows(system: System) -> list[tuple[int, str]]:
+    """(index in x, name) of the Euler angles theta bounded by theta_max (Problem 1, items 4-5)."""
+    rows = []
+    if "theta" in system.task:
+        rows.append((system.task.index("theta"), "object theta"))
+    offset = 2 * system.m
+    for i, agent in enumerate(system.agents):
+        names = agent.chain.joint_names
+        if "base_theta" in names:
+            rows.append(
+                (offset + system.q_slices[i].start + names.index("base_theta"), f"{agent.name} base theta")
+            )
+    return rows
+
+
+def _state_bounds(system: System, limits: Limits, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of the rows ``names`` (as :func:`state_constraints` lays them out) from ``limits``."""
+    bounded = [
+        k for k in range(system.nq) if np.isfinite(limits.q_lower[k]) or np.isfinite(limits.q_upper[k])
+    ]
+    joint_rows = sum(1 for n in names if n.endswith(" joint bound"))
+    if len(bounded) != joint_rows:
+        raise ValueError(
+            f"limits bound {len(bounded)} joints but the constraint set was built with {joint_rows}: "
+            "which joints are bounded is part of the structure; build the problem anew to change it"
+        )
+    lo, hi = [], []
+    n_clear = sum(1 for n in names if n.startswith("clearance "))
+    lo += [0.0] * n_clear
+    hi += [np.inf] * n_clear
+    for _ in _theta_rows(system):
+        lo.append(-limits.theta_max)
+        hi.append(limits.theta_max)
+    lo += list(np.asarray(limits.det_min, float))
+    hi += [np.inf] * system.n_agents
+    lo += [limits.q_lower[k] for k in bounded]
+    hi += [limits.q_upper[k] for k in bounded]
+    lo += list(-np.asarray(limits.qdot_max, float))
+    hi += list(np.asarray(limits.qdot_max, float))
+    return np.array(lo, float), np.array(hi, float)
+
+
+def state_constraints(
+    system: System,
+    obstacle_names: list[str],
+    limits: Limits,
+    method: CollisionMethod = "exact",
+    env0: np.ndarray | None = None,
+) -> ConstraintSet:
+    """The state constraint set X of the paper, plus joint and joint-speed bounds.
+
+    Rows, in order: the clearance of every collision pair (:func:`collision_pairs`), the
+    bounded Euler angles theta, det(J_i J_i^T) of every agent, the bounded joints, and every
+    joint speed. ``env`` holds :data:`OBSTACLE_ENV` entries per obstacle.
+    """
     x = system.x_sym
+    env = ca.SX.sym("env", OBSTACLE_ENV * len(obstacle_names))
     x_O, _, q = system.split(x)
     centers, shapes_inv = system.body_expr
-    exprs, lo, hi, names, kinds = [], [], [], [], []
+    exprs, names, kinds = [], [], []
 
-    def add(expr, lower, upper, name, kind):
+    def add(expr, name, kind):
         exprs.append(expr)
-        lo.append(lower)
-        hi.append(upper)
         names.append(name)
         kinds.append(kind)
 
     Q_body_local = [np.linalg.inv(a.body.shape) for a in system.agents]
     Q_body_local.append(np.linalg.inv(system.object.body.shape))
-    method = scenario.controller.collision
-    for pair in collision_pairs(scenario):
+    body_names = system.body_names()
+    for pair in collision_pairs(system.n_agents, len(obstacle_names)):
         kind, a, b, z = pair
         if z is not None:
-            obs = scenario.obstacles[z]
-            Q_z = np.linalg.inv(obs.shape)
+            block = env[OBSTACLE_ENV * z : OBSTACLE_ENV * (z + 1)]
+            c_z, Q_z = block[:3], ca.reshape(block[3:], 3, 3)
             ratio = trace_ratio(Q_body_local[a], Q_z)
-            g = ellipsoid_separation(centers[a], shapes_inv[a], ca.DM(obs.center), ca.DM(Q_z), ratio, method)
+            g = ellipsoid_separation(centers[a], shapes_inv[a], c_z, Q_z, ratio, method)
         else:
-            ratio = trace_ratio(Q_body_local[a], Q_body_local[b])
+            ratio = float(trace_ratio(Q_body_local[a], Q_body_local[b]))
             g = ellipsoid_separation(centers[a], shapes_inv[a], centers[b], shapes_inv[b], ratio, method)
-        add(g, 0.0, np.inf, f"clearance {pair_name(scenario, pair)}", kind)
-    theta_max = scenario.theta_max
-    if "theta" in scenario.task:
-        add(x_O[scenario.task.index("theta")], -theta_max, theta_max, "object theta", "theta")
-    for i, a in enumerate(scenario.agents):
-        qi = q[system.q_slices[i]]
-        if "theta" in a.base.dofs:
-            add(qi[a.base.dofs.index("theta")], -theta_max, theta_max, f"{a.name} base theta", "theta")
+        add(g, f"clearance {pair_name(body_names, obstacle_names, pair)}", kind)
+    for k, name in _theta_rows(system):
+        add(x[k], name, "theta")
     det = system.manipulability(q)
     qdot = system.qdot(x)
-    q_lo, q_hi = scenario.q_bounds()
     names_q = system.state_names[2 * system.m :]
-    for i, a in enumerate(scenario.agents):
-        add(det[i], a.det_min, np.inf, f"{a.name} det(J J^T)", "singularity")
+    for i, a in enumerate(system.agents):
+        add(det[i], f"{a.name} det(J J^T)", "singularity")
     for k, name in enumerate(names_q):
-        if np.isfinite(q_lo[k]) or np.isfinite(q_hi[k]):
-            add(q[k], q_lo[k], q_hi[k], f"{name} joint bound", "joint")
-    qdot_max = scenario.qdot_max()
+        if np.isfinite(limits.q_lower[k]) or np.isfinite(limits.q_upper[k]):
+            add(q[k], f"{name} joint bound", "joint")
     for k, name in enumerate(names_q):
-        add(qdot[k], -qdot_max[k], qdot_max[k], f"{name} speed bound", "velocity")
-    fn = ca.Function("state_constraints", [x], [ca.vertcat(*exprs)], ["x"], ["g"], CALL_DERIVATIVES)
-    return ConstraintSet(fn, np.array(lo, float), np.array(hi, float), names, kinds)
+        add(qdot[k], f"{name} speed bound", "velocity")
+    fn = ca.Function(
+        "state_constraints", [x, env], [ca.vertcat(*exprs)], ["x", "env"], ["g"], CALL_DERIVATIVES
+    )
+    lower, upper = _state_bounds(system, limits, names)
+    env0 = np.zeros(env.shape[0]) if env0 is None else np.asarray(env0, float)
+    return ConstraintSet(fn, lower, upper, names, kinds, env0)
 
 
 def input_constraints(
-    scenario: Scenario, system: System
+    system: System, limits: Limits, input_set: Literal["box", "torque"] = "box"
 ) -> tuple[np.ndarray, np.ndarray, ConstraintSet | None]:
     """The input set U: box bounds on u, and for ``input_set: torque`` the joint torques.
 
@@ -169,8 +271,8 @@ def input_constraints(
     ``tau_i = J_i^T u_i`` of Problem 1 bounded componentwise by u_max, exactly
     (the paper's norm bound on u_i approximates this).
     """
-    u_max = np.concatenate([a.bounds.u_max for a in scenario.agents])
-    if scenario.controller.input_set == "box":
+    u_max = np.asarray(limits.u_max, float)
+    if input_set == "box":
         return -u_max, u_max, None
     x, u = system.x_sym, system.u_sym
     _, _, q = system.split(x)
@@ -180,21 +282,20 @@ def input_constraints(
         taus.append(J.T @ u[i * system.m : (i + 1) * system.m])
     fn = ca.Function("torques", [x, u], [ca.vertcat(*taus)], ["x", "u"], ["tau"], CALL_DERIVATIVES)
     names = [f"{n} torque" for n in system.state_names[2 * system.m :]]
-    cs = ConstraintSet(fn, -u_max, u_max, names, ["torque"] * len(names))
+    cs = ConstraintSet(fn, -u_max, u_max, names, ["torque"] * len(names), np.zeros(0))
     big = np.full_like(u_max, np.inf)
     return -big, big, cs
 
 
-def state_constraint_report(scenario: Scenario, x: np.ndarray) -> list[str]:
-    """Messages for every state constraint that x violates (used to validate scenarios).
+def state_constraint_report(cs: ConstraintSet, x: np.ndarray, env: np.ndarray | None = None) -> list[str]:
+    """Messages for every state constraint that x violates (used to validate problems).
 
     Joint bounds are strict, as the paper's (eps < a < pi/2 - eps): a state on one is rejected.
     """
-    cs = scenario.state_set
-    g = np.array(cs.function(x)).ravel()
+    g = cs(x, env)
     messages = [
         f"{name} = {value:.6g} is outside [{lo:.6g}, {hi:.6g}]"
-        + (" (a body starts inside an obstacle or another body)" if "clearance" in name else "")
+        + (" (the bodies overlap)" if "clearance" in name else "")
         for name, value, lo, hi in cs.violations(g)
     ]
     kinds = np.array(cs.kinds)

@@ -8,6 +8,11 @@ proof (Appendix C): the rest of the last plan, then the terminal controller u_f
 (the LQR of the Riccati terminal weight, clipped to U). Each is recorded as a
 fallback. The controller never raises on a failed solve and never returns a
 non-finite input.
+
+The situation may change while the loop runs: :meth:`Controller.set_goal`,
+:meth:`~Controller.set_obstacles` and :meth:`~Controller.set_parameters` take effect
+at the next sample, with no rebuild and no compile (they change the OCP's runtime
+parameters and bounds); the warm start is kept.
 """
 
 from __future__ import annotations
@@ -42,6 +47,24 @@ class Controller:
         self.plan: np.ndarray | None = None  # last admissible w
         self.lam: np.ndarray | None = None
         self.plan_age = 0  # samples since the plan was computed (its input index now)
+
+    def set_goal(self, pose: np.ndarray, q_des: np.ndarray | None = None) -> None:
+        """A new goal pose of the object (q_des by inverse kinematics unless given)."""
+        self.ocp.set_goal(pose, q_des)
+
+    def set_obstacles(
+        self,
+        centers: np.ndarray | None = None,
+        velocities: np.ndarray | None = None,
+        shapes: np.ndarray | None = None,
+    ) -> None:
+        """Where the obstacles are now: centres (Z, 3), velocities (Z, 3), shape matrices (Z, 3, 3)."""
+        self.ocp.set_obstacles(centers, velocities, shapes)
+
+    def set_parameters(self, **values: object) -> None:
+        """Weights, load, barrier decay or bounds by name (see
+        :meth:`~coopmpc.ocp.OptimalControlProblem.set_parameters`)."""
+        self.ocp.set_parameters(**values)
 
     def _fallback_input(self, x: np.ndarray) -> np.ndarray:
         """u-bar: the last plan's input for the current interval, then the terminal controller u_f."""

@@ -3,17 +3,30 @@
 The object's pose is ``x_O = [p_O, eta_O]`` (x-y-z Euler angles) and its velocity
 ``v_O = [p_O_dot, omega_O]`` (world-frame angular velocity), both 6-vectors here;
 reduced task spaces select rows and columns (see :mod:`coopmpc.system`).
+
+The paper places the object frame at the centre of mass. Here the centre of mass
+may sit at ``com`` in the object frame (a load known only roughly): with
+``r = R_O com`` the wrench about the frame origin is that of a body whose mass is
+off its reference point. With ``com = 0`` every expression reduces to the paper's.
+
+The inertial parameters (mass, centre of mass, inertia) may be numbers or CasADi
+symbols: the optimal control problem takes them as runtime parameters
+(:data:`OBJECT_PARAMETERS`), so an estimated load needs no new code.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from coopmpc.geometry import ellipsoid_in_frame, euler_rate_jacobian, euler_to_rotation, skew
 from coopmpc.robots import GRAVITY
+
+#: Layout of the object's inertial parameter vector theta (10 entries).
+OBJECT_PARAMETERS = ("mass", "com_x", "com_y", "com_z", "Ixx", "Iyy", "Izz", "Ixy", "Ixz", "Iyz")
 
 
 @dataclass(frozen=True)
@@ -27,12 +40,37 @@ class Body:
 
 @dataclass(frozen=True)
 class RigidObject:
-    """Mass, inertia about the centre of mass (body frame) and bounding ellipsoid."""
+    """Mass, inertia about the centre of mass (object frame), bounding ellipsoid, centre of mass.
 
-    mass: float
-    inertia: tuple[tuple[float, ...], ...]
+    ``mass``, ``inertia`` and ``com`` may be numbers or CasADi symbols (see :meth:`symbolic`).
+    """
+
+    mass: Any
+    inertia: Any
     body: Body
     gravity: tuple[float, float, float] = tuple(GRAVITY)
+    com: Any = (0.0, 0.0, 0.0)
+
+    def parameters(self) -> np.ndarray:
+        """theta = [mass, com, Ixx, Iyy, Izz, Ixy, Ixz, Iyz] of a numeric object."""
+        I = np.asarray(self.inertia, float)
+        return np.array(
+            [self.mass, *np.ravel(self.com), I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]]
+        )
+
+    def symbolic(self, theta: ca.SX) -> RigidObject:
+        """The same object with its inertial parameters taken from the symbols theta (10)."""
+        return RigidObject(theta[0], inertia_matrix(theta[4:10]), self.body, self.gravity, theta[1:4])
+
+
+def inertia_matrix(entries: Any) -> Any:
+    """The symmetric 3x3 inertia from [Ixx, Iyy, Izz, Ixy, Ixz, Iyz]."""
+    xx, yy, zz, xy, xz, yz = (entries[k] for k in range(6))
+    return ca.vertcat(ca.horzcat(xx, xy, xz), ca.horzcat(xy, yy, yz), ca.horzcat(xz, yz, zz))
+
+
+def _matrix(value: Any) -> Any:
+    return value if isinstance(value, (ca.SX, ca.MX, ca.DM)) else ca.DM(np.array(value, dtype=float))
 
 
 def object_representation_jacobian(eta: ca.SX) -> ca.SX:
@@ -41,16 +79,26 @@ def object_representation_jacobian(eta: ca.SX) -> ca.SX:
 
 
 def object_dynamics(obj: RigidObject, eta: ca.SX, omega: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
-    """M_O, C_O, g_O of eq. (object dynamics_2) in world coordinates.
+    """M_O, C_O, g_O of eq. (object dynamics_2) in world coordinates, about the object frame.
 
-    ``M_O = diag(m I_3, R I R^T)``, ``C_O = diag(0, S(omega) R I R^T)``,
-    ``g_O = [-m gravity; 0]``; ``M_O_dot - 2 C_O`` is skew-symmetric.
+    With ``r = R com`` and ``I_c = R I R^T``:
+    ``M_O = [[m I_3, -m S(r)], [m S(r), I_c - m S(r)^2]]``,
+    ``C_O = [[0, -m S(r_dot)], [0, S(omega) I_c - m S(r) S(r_dot)]]`` (``r_dot = omega x r``),
+    ``g_O = [-m gravity; -m r x gravity]``; ``M_O_dot - 2 C_O`` is skew-symmetric.
+    For ``com = 0`` these are the paper's ``diag(m I_3, R I R^T)``, ``diag(0, S(omega) R I R^T)``.
     """
     R = euler_to_rotation(eta)
-    I_world = R @ ca.DM(np.array(obj.inertia, dtype=float)) @ R.T
-    M = ca.diagcat(obj.mass * ca.DM.eye(3), I_world)
-    C = ca.diagcat(ca.DM.zeros(3, 3), skew(omega) @ I_world)
-    g = ca.vertcat(-obj.mass * ca.DM(obj.gravity), ca.DM.zeros(3))
+    m = obj.mass
+    I_world = R @ _matrix(obj.inertia) @ R.T
+    r = R @ _matrix(obj.com)
+    S_r = skew(r)
+    S_rdot = skew(ca.cross(omega, r))
+    gravity = ca.DM(obj.gravity)
+    M = ca.blockcat([[m * ca.DM.eye(3), -m * S_r], [m * S_r, I_world - m * S_r @ S_r]])
+    C = ca.blockcat(
+        [[ca.DM.zeros(3, 3), -m * S_rdot], [ca.DM.zeros(3, 3), skew(omega) @ I_world - m * S_r @ S_rdot]]
+    )
+    g = ca.vertcat(-m * gravity, -m * ca.cross(r, gravity))
     return M, C, g
 
 
@@ -62,4 +110,5 @@ def object_ellipsoid(obj: RigidObject, p: ca.SX, eta: ca.SX) -> tuple[ca.SX, ca.
 def object_energy(obj: RigidObject, p: ca.SX, eta: ca.SX, v: ca.SX) -> ca.SX:
     """Kinetic plus potential energy of the object."""
     M, _, _ = object_dynamics(obj, eta, v[3:])
-    return 0.5 * v.T @ M @ v - obj.mass * ca.dot(ca.DM(obj.gravity), p)
+    c = p + euler_to_rotation(eta) @ _matrix(obj.com)
+    return 0.5 * v.T @ M @ v - obj.mass * ca.dot(ca.DM(obj.gravity), c)

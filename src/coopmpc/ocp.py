@@ -25,18 +25,39 @@ also checked at the interior RK4 substep states, and tightened by ``backoff``.
 Terminal cost ``V = e^T P e`` with P either the discrete Riccati matrix of the system
 linearised at the goal (``P: riccati``, see :func:`riccati_terminal_weight`), or as
 given; an optional terminal set ``e^T P e <= terminal_alpha``.
+
+Runtime parameters. The NLP is symbolic in ``p`` (:class:`ParameterLayout`): the
+measured state, the goal ``x_des`` and what follows from it (``u_ref``, ``P``), the
+weights, the object's inertial parameters theta, the barrier's gamma and every
+obstacle's centre, velocity and inverse shape; the obstacles' centres are predicted
+along the horizon, ``c + v tau``. The bounds are numbers passed with each solve. So a
+new goal, obstacle, load, weight or bound (:meth:`OptimalControlProblem.set_goal`,
+``set_obstacles``, ``set_parameters``) changes numbers only: the generated code, and
+its cache key, depend on the structure alone (:class:`OcpConfig`: the team, the number
+of obstacles, the horizon, the collision formulation). ``OcpConfig.parametric = False``
+compiles the situation in as constants instead (one compile per situation).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
+from typing import Literal
 
 import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from coopmpc.constraints import COLLISION_KINDS, ConstraintSet, input_constraints, state_constraints
-from coopmpc.scenario import Scenario
+from coopmpc.constraints import (
+    COLLISION_KINDS,
+    OBSTACLE_ENV,
+    CollisionMethod,
+    ConstraintSet,
+    Limits,
+    input_constraints,
+    obstacle_env,
+    state_constraints,
+)
+from coopmpc.object import OBJECT_PARAMETERS
 from coopmpc.system import System
 
 
@@ -47,47 +68,43 @@ def rk4_step(f: ca.Function, h: float, substeps: int, sym: type = ca.SX) -> ca.F
     the OCP checks the path constraints between the shooting nodes as well. With
     ``sym=ca.MX`` f stays a function call, so derivatives of F are chained through
     the derivatives of f instead of being expanded (much smaller generated code).
+    Inputs of f after ``(x, u)`` (the parameters theta of ``System.f_param``) are passed on.
     """
     x = sym.sym("x", f.size1_in(0))
     u = sym.sym("u", f.size1_in(1))
+    extra = [sym.sym(f.name_in(k), f.size1_in(k)) for k in range(2, f.n_in())]
     dt = h / substeps
     xk = x
     interior = []
     for j in range(substeps):
-        k1 = f(xk, u)
-        k2 = f(xk + dt / 2 * k1, u)
-        k3 = f(xk + dt / 2 * k2, u)
-        k4 = f(xk + dt * k3, u)
+        k1 = f(xk, u, *extra)
+        k2 = f(xk + dt / 2 * k1, u, *extra)
+        k3 = f(xk + dt / 2 * k2, u, *extra)
+        k4 = f(xk + dt * k3, u, *extra)
         xk = xk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         if j < substeps - 1:
             interior.append(xk)
     x_sub = ca.horzcat(*interior) if interior else sym.zeros(x.shape[0], 0)
-    return ca.Function("F", [x, u], [xk, x_sub], ["x", "u"], ["x_next", "x_sub"])
+    names = ["x", "u"] + [f.name_in(k) for k in range(2, f.n_in())]
+    return ca.Function("F", [x, u, *extra], [xk, x_sub], names, ["x_next", "x_sub"])
 
 
-def _diag(value: float | list[float], size: int) -> np.ndarray:
-    return np.diag(np.full(size, float(value)) if np.isscalar(value) else np.asarray(value, float))
-
-
-def linearisation(system: System, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(A, B) = (df/dx, df/du) at (x, u)."""
-    jac = ca.Function(
-        "AB",
-        [system.x_sym, system.u_sym],
-        [ca.jacobian(system.f_expr, system.x_sym), ca.jacobian(system.f_expr, system.u_sym)],
-    )
-    A, B = jac(x, u)
+def linearisation(
+    system: System, x: np.ndarray, u: np.ndarray, theta: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) = (df/dx, df/du) at (x, u), for the object parameters theta (default nominal)."""
+    A, B = system.jacobians(x, u, system.theta_nominal if theta is None else theta)
     return np.array(A), np.array(B)
 
 
-def minimal_coordinates(system: System, x_des: np.ndarray) -> np.ndarray:
+def minimal_coordinates(system: System, x_des: np.ndarray, theta: np.ndarray | None = None) -> np.ndarray:
     """T (nx x 2m): state perturbations tangent to the grasp constraint, dx = T dz, z = (x_O, v_O).
 
     Under the rigid grasp q is a function of x_O, with dq = K dx_O and
     K = (dq/dt)/(dv_O) (dv_O/dx_O_dot) = (df_3/dv_O) J_Or at the goal.
     """
     m = system.m
-    A, _ = linearisation(system, x_des, np.zeros(system.nu))
+    A, _ = linearisation(system, x_des, np.zeros(system.nu), theta)
     dq_dv = A[2 * m :, m : 2 * m]
     dxO_dv = A[:m, m : 2 * m]  # J_Or^-1
     K = dq_dv @ np.linalg.inv(dxO_dv)
@@ -99,7 +116,13 @@ def minimal_coordinates(system: System, x_des: np.ndarray) -> np.ndarray:
 
 
 def riccati_terminal_weight(
-    system: System, x_des: np.ndarray, u_des: np.ndarray, Q: np.ndarray, R: np.ndarray, h: float
+    system: System,
+    x_des: np.ndarray,
+    u_des: np.ndarray,
+    Q: np.ndarray,
+    R: np.ndarray,
+    h: float,
+    theta: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """P from the discrete algebraic Riccati equation at the goal (Theorem 1's terminal cost).
 
@@ -113,8 +136,8 @@ def riccati_terminal_weight(
     u_f = u_des - K e is the terminal controller of Theorem 1.
     """
     m = system.m
-    A, B = linearisation(system, x_des, u_des)
-    T = minimal_coordinates(system, x_des)
+    A, B = linearisation(system, x_des, u_des, theta)
+    T = minimal_coordinates(system, x_des, theta)
     Az, Bz = (A @ T)[: 2 * m], B[: 2 * m]
     nz, nu = Az.shape[0], Bz.shape[1]
     big = np.zeros((nz + nu, nz + nu))
@@ -168,57 +191,249 @@ class OcpLayout:
         return w
 
 
+@dataclass(frozen=True)
+class OcpConfig:
+    """The structure of the OCP: what the generated code is built for (its cache key).
+
+    ``terminal_weight``: ``riccati`` (P of the linearisation at the goal, recomputed
+    when the goal, the weights or the load change), ``Q`` (P = Q), or ``given``
+    (``Situation.P_diag``). ``barrier``: the collision rows as the discrete-time barrier
+    ``h(x_{k+1}) >= (1 - gamma) h(x_k)`` (gamma a runtime parameter) instead of ``h >= 0``.
+    ``parametric``: False compiles the situation in as constants (a new compile per value).
+    """
+
+    h: float
+    intervals: int
+    rk_substeps: int = 2
+    input_set: Literal["box", "torque"] = "box"
+    collision: CollisionMethod = "exact"
+    barrier: bool = False
+    terminal_weight: Literal["riccati", "Q", "given"] = "riccati"
+    input_cost: Literal["offset", "absolute"] = "offset"
+    terminal_alpha: float | None = None
+    parametric: bool = True
+
+
+@dataclass(frozen=True)
+class Situation:
+    """The numbers of one situation, all changeable at run time without a rebuild.
+
+    ``Q_diag``/``R_diag`` the cost weights, ``P_diag`` the terminal weight when it is
+    given, ``theta`` the object's inertial parameters (:data:`coopmpc.object.OBJECT_PARAMETERS`),
+    ``gamma`` the barrier's decay, obstacles by centre (Z, 3), velocity (Z, 3) and shape
+    matrix P (Z, 3, 3) at the current time, and the bounds (:class:`~coopmpc.constraints.Limits`).
+    """
+
+    x_des: np.ndarray
+    Q_diag: np.ndarray
+    R_diag: np.ndarray
+    theta: np.ndarray
+    limits: Limits
+    gamma: float = 0.0
+    obstacle_center: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    obstacle_velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    obstacle_shape: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    P_diag: np.ndarray | None = None
+
+
+class ParameterLayout:
+    """Where each runtime parameter sits in p (see the module docstring)."""
+
+    def __init__(self, nx: int, nu: int, n_obstacles: int) -> None:
+        sizes = {
+            "x0": nx,
+            "x_des": nx,
+            "u_ref": nu,
+            "Q": nx,
+            "R": nu,
+            "P": nx * nx,
+            "theta": len(OBJECT_PARAMETERS),
+            "gamma": 1,
+            "obstacles": (OBSTACLE_ENV + 3) * n_obstacles,  # centre, velocity, inverse shape
+        }
+        self.slices: dict[str, slice] = {}
+        start = 0
+        for name, n in sizes.items():
+            self.slices[name] = slice(start, start + n)
+            start += n
+        self.size = start
+        self.n_obstacles = n_obstacles
+
+    def __getitem__(self, name: str) -> slice:
+        return self.slices[name]
+
+    def obstacle_env(self, p: ca.SX | ca.MX, tau: float) -> ca.SX | ca.MX:
+        """The obstacles' env (:func:`coopmpc.constraints.obstacle_env` layout) predicted tau s ahead."""
+        blocks = []
+        obs = p[self["obstacles"]]
+        for z in range(self.n_obstacles):
+            b = obs[(OBSTACLE_ENV + 3) * z : (OBSTACLE_ENV + 3) * (z + 1)]
+            blocks += [b[:3] + tau * b[3:6], b[6:]]
+        return ca.vertcat(*blocks) if blocks else p[0:0]
+
+
 class OptimalControlProblem:
     """The NLP of one NMPC step, built once: ``min_w J(w; p)  s.t.  lbg <= g(w; p) <= ubg``.
 
-    Parameters ``p = [x(t_i), x_des, u_ref]``. Attributes: ``nlp`` (dict for
-    ``nlpsol``, SX), ``lbw, ubw, lbg, ubg``, ``layout``, ``F`` (the RK4 step),
+    Built from a :class:`~coopmpc.system.System`, an :class:`OcpConfig` (the structure)
+    and a :class:`Situation` (the numbers, see :meth:`set_situation`). Attributes: ``nlp``
+    (dict for ``nlpsol``, SX), ``lbw, ubw, lbg, ubg`` (the current bounds), ``layout``,
+    ``params`` (:class:`ParameterLayout`), ``F`` (the RK4 step ``(x, u, theta)``),
     ``equality`` (per constraint), ``ng_stage`` (stage-wise constraint counts, see
-    :meth:`transcribe`), ``P``, ``u_ref``, ``x_des``.
+    :meth:`transcribe`), ``P``, ``K``, ``u_hold``, ``u_ref``, ``x_des``, ``version`` (counts
+    the changes of the situation; back-ends refresh what depends on it).
     """
 
-    def __init__(self, scenario: Scenario, system: System | None = None) -> None:
-        self.scenario = scenario
-        self.system = system = system or scenario.system
-        ctrl = scenario.controller
-        self.h, self.N = ctrl.h, ctrl.intervals
+    def __init__(
+        self, system: System, config: OcpConfig, situation: Situation, obstacle_names: list[str]
+    ) -> None:
+        self.system, self.config = system, config
+        self.obstacle_names = list(obstacle_names)
+        self.h, self.N = config.h, config.intervals
         nx, nu, N = system.nx, system.nu, self.N
         self.layout = OcpLayout(nx, nu, N)
-        self.x_des = scenario.x_des()
-        self.u_hold = system.holding_wrench(self.x_des)
-        w = ctrl.weights
-        self.u_ref = self.u_hold if w.input_cost == "offset" else np.zeros(nu)
+        self.params = ParameterLayout(nx, nu, len(obstacle_names))
+        self.F = rk4_step(system.f_param, self.h, config.rk_substeps)
+        env0 = obstacle_env(situation.obstacle_center, situation.obstacle_shape)
+        self.state_set: ConstraintSet = state_constraints(
+            system, self.obstacle_names, situation.limits, config.collision, env0
+        )
+        _, _, self.torque_set = input_constraints(system, situation.limits, config.input_set)
+        self._barrier = np.array(
+            [config.barrier and k in COLLISION_KINDS for k in self.state_set.kinds], bool
+        )
+        self.version = 0
+        self._row_blocks: list[tuple[str, int, int]] = []
+        self.set_situation(situation)
+        self.nlp, _, _, self.equality, self.ng_stage = self.transcribe(ca.SX)
+        self._update_bounds()
+        self.objective = ca.Function("J", [self.nlp["x"], self.nlp["p"]], [self.nlp["f"]])
+        H = ca.hessian(self.nlp["f"], self.nlp["x"])[0]  # constant in w: the cost is quadratic
+        self.cost_hessian = ca.Function("H", [self.nlp["p"]], [H])
+
+    # ------------------------------------------------------------------ the situation
+    def set_situation(self, situation: Situation) -> None:
+        """Take a new situation: goal, weights, load, obstacles and bounds (no rebuild)."""
+        if self.version and not self.config.parametric:
+            raise ValueError(
+                "this OCP has its situation compiled in (parametric: false); build it anew to change it"
+            )
+        system, cfg = self.system, self.config
+        Z = len(self.obstacle_names)
+        for key, shape in (
+            ("x_des", (system.nx,)),
+            ("Q_diag", (system.nx,)),
+            ("R_diag", (system.nu,)),
+            ("theta", (len(OBJECT_PARAMETERS),)),
+            ("obstacle_center", (Z, 3)),
+            ("obstacle_velocity", (Z, 3)),
+            ("obstacle_shape", (Z, 3, 3)),
+        ):
+            if np.shape(getattr(situation, key)) != shape:
+                raise ValueError(
+                    f"situation.{key} has shape {np.shape(getattr(situation, key))}; it needs {shape}"
+                )
+        self.situation = situation
+        self.x_des = np.asarray(situation.x_des, float)
+        self.Q, self.R = np.diag(situation.Q_diag), np.diag(situation.R_diag)
+        self.u_hold = system.holding_wrench(self.x_des, situation.theta)
+        self.u_ref = self.u_hold if cfg.input_cost == "offset" else np.zeros(system.nu)
         self.K: np.ndarray | None = None  # LQR gain of the terminal controller (P: riccati)
-        self.Q, self.R = _diag(w.Q, nx), _diag(w.R, nu)
-        if w.P == "riccati":
-            if w.input_cost != "offset":
+        if cfg.terminal_weight == "riccati":
+            if cfg.input_cost != "offset":
                 raise ValueError(
                     "controller.weights.P: 'riccati' needs input_cost 'offset' (the goal is an equilibrium "
                     "of the cost only then); give P as 'Q', a number or a list instead"
                 )
-            self.P, self.K = riccati_terminal_weight(system, self.x_des, self.u_hold, self.Q, self.R, self.h)
-        elif w.P == "Q":
+            self.P, self.K = riccati_terminal_weight(
+                system, self.x_des, self.u_hold, self.Q, self.R, self.h, situation.theta
+            )
+        elif cfg.terminal_weight == "Q":
             self.P = self.Q.copy()
         else:
-            self.P = _diag(w.P, nx)
-        self.F = rk4_step(system.f, self.h, ctrl.rk_substeps)
-        self.state_set: ConstraintSet = (
-            scenario.state_set if system is scenario.system else state_constraints(scenario, system)
-        )
-        u_lo, u_hi, self.torque_set = input_constraints(scenario, system)
+            self.P = np.diag(situation.P_diag)
+        self.version += 1
+        if self._row_blocks:
+            self._update_bounds()
 
-        self._gamma = ctrl.collision_decay
-        self._barrier = np.array(
-            [self._gamma is not None and k in COLLISION_KINDS for k in self.state_set.kinds], bool
-        )
-        self._s_lo, self._s_hi = self.state_set.tightened(ctrl.backoff)
-        self.nlp, self.lbg, self.ubg, self.equality, self.ng_stage = self.transcribe(ca.SX)
-        lbw, ubw = np.full(self.layout.nw, -np.inf), np.full(self.layout.nw, np.inf)
-        for k in range(N):
-            lbw[self.layout.u_index(k)], ubw[self.layout.u_index(k)] = u_lo, u_hi
-        self.lbw, self.ubw = lbw, ubw
-        self.objective = ca.Function("J", [self.nlp["x"], self.nlp["p"]], [self.nlp["f"]])
+    def set_goal(self, pose: np.ndarray, q_des: np.ndarray | None = None) -> None:
+        """A new goal pose of the object; q_des by inverse kinematics from the current one."""
+        system = self.system
+        pose = np.asarray(pose, float)
+        if pose.shape != (system.m,):
+            raise ValueError(
+                f"goal pose has {pose.size} entries; the task {list(system.task)} has {system.m}"
+            )
+        if q_des is None:
+            q_des, residual = system.inverse_kinematics(pose, self.x_des[2 * system.m :])
+            if residual > 1e-9:
+                raise ValueError(
+                    f"goal pose {pose.tolist()} cannot be held by the grasps (inverse kinematics residual "
+                    f"{residual:.2g}); give q_des, or a goal within the arms' reach"
+                )
+        x_des = system.state(pose, np.zeros(system.m), q_des)
+        self.set_situation(replace(self.situation, x_des=x_des))
 
+    def set_obstacles(
+        self,
+        centers: np.ndarray | None = None,
+        velocities: np.ndarray | None = None,
+        shapes: np.ndarray | None = None,
+    ) -> None:
+        """Obstacles' centres (Z, 3), velocities (Z, 3) and shape matrices P (Z, 3, 3), now."""
+        s = self.situation
+        self.set_situation(
+            replace(
+                s,
+                obstacle_center=s.obstacle_center
+                if centers is None
+                else np.asarray(centers, float).reshape(-1, 3),
+                obstacle_velocity=s.obstacle_velocity
+                if velocities is None
+                else np.asarray(velocities, float).reshape(-1, 3),
+                obstacle_shape=s.obstacle_shape
+                if shapes is None
+                else np.asarray(shapes, float).reshape(-1, 3, 3),
+            )
+        )
+
+    def set_parameters(self, **values: object) -> None:
+        """Change entries of the situation by name (``Q_diag``, ``R_diag``, ``theta``, ``gamma``,
+        ``P_diag``) or of its limits (``u_max``, ``qdot_max``, ``q_lower``, ``q_upper``,
+        ``det_min``, ``theta_max``, ``backoff``)."""
+        s = self.situation
+        limit_keys = {k: values.pop(k) for k in list(values) if k in Limits.__dataclass_fields__}
+        unknown = [k for k in values if k not in Situation.__dataclass_fields__ or k in ("limits",)]
+        if unknown:
+            raise ValueError(
+                f"unknown parameters {unknown}; choose from {sorted(Situation.__dataclass_fields__)} "
+                f"or the limits {sorted(Limits.__dataclass_fields__)}"
+            )
+        values = {k: (np.asarray(v, float) if k != "gamma" else float(v)) for k, v in values.items()}
+        self.set_situation(replace(s, limits=s.limits.changed(**limit_keys), **values))
+
+    def parameters(self, x0: np.ndarray) -> np.ndarray:
+        """p for a measured state, in the current situation."""
+        s = self.situation
+        obstacles = [
+            np.r_[c, v, np.linalg.inv(P).ravel()]
+            for c, v, P in zip(s.obstacle_center, s.obstacle_velocity, s.obstacle_shape, strict=True)
+        ]
+        return np.concatenate(
+            [
+                np.asarray(x0, float),
+                self.x_des,
+                self.u_ref,
+                np.asarray(s.Q_diag, float),
+                np.asarray(s.R_diag, float),
+                self.P.ravel(),
+                np.asarray(s.theta, float),
+                [s.gamma],
+                *obstacles,
+            ]
+        )
+
+    # ------------------------------------------------------------------ the NLP
     def transcribe(self, sym: type = ca.SX) -> tuple[dict, np.ndarray, np.ndarray, list[bool], list[int]]:
         """The NLP with ``sym`` (SX: every function inlined; MX: calls to F and the constraints).
 
@@ -227,120 +442,146 @@ class OptimalControlProblem:
         ``x_0 - x(t_i)`` (k = 0) or the path constraints of x_k (k > 0), the torques, the path
         constraints at the interior substeps, and the barrier rows
         ``h(F(x_k, u_k)) - (1 - gamma) h(x_k)``. Returns
-        ``(nlp, lbg, ubg, equality, ng_stage)`` with ``ng_stage[k] = len(c_k)``.
+        ``(nlp, lbg, ubg, equality, ng_stage)`` with ``ng_stage[k] = len(c_k)`` and the
+        current bounds.
         """
-        nx, nu, N = self.system.nx, self.system.nu, self.N
-        F = (
-            self.F
-            if sym is ca.SX
-            else rk4_step(self.system.f, self.h, self.scenario.controller.rk_substeps, sym)
-        )
+        nx, N, cfg = self.system.nx, self.N, self.config
+        F = self.F if sym is ca.SX else rk4_step(self.system.f_param, self.h, cfg.rk_substeps, sym)
         W = sym.sym("w", self.layout.nw)
-        p = sym.sym("p", 2 * nx + nu)
-        x0, xd, ur = p[:nx], p[nx : 2 * nx], p[2 * nx :]
+        p_in = sym.sym("p", self.params.size)
+        p = p_in if cfg.parametric else ca.vertcat(p_in[:nx], ca.DM(self.parameters(self.x_des)[nx:]))
+        P_ = self.params
+        x0, xd, ur = p[P_["x0"]], p[P_["x_des"]], p[P_["u_ref"]]
+        q_w, r_w, Pm = p[P_["Q"]], p[P_["R"]], ca.reshape(p[P_["P"]], nx, nx)
+        theta, gamma = p[P_["theta"]], p[P_["gamma"]]
         Xs = [W[self.layout.x_index(k)] for k in range(N + 1)]
         Us = [W[self.layout.u_index(k)] for k in range(N)]
-        Qd, Rd, Pd = ca.DM(self.Q), ca.DM(self.R), ca.DM(self.P)
-        barrier, s_lo, s_hi, gamma = self._barrier, self._s_lo, self._s_hi, self._gamma
-        node = ~barrier  # rows checked plainly at the nodes (all, without the barrier)
-        rows: list[tuple] = []  # (expr, lower, upper, equality)
+        barrier = self._barrier
+        node_rows = np.nonzero(~barrier)[0].tolist()  # rows checked plainly at the nodes
+        idx = np.nonzero(barrier)[0].tolist()
+        g_fn = self.state_set.function
+        rows: list[tuple] = []  # (expr, bound tag, stage or substep index)
         ng_stage = []
         J = 0
+        substeps = cfg.rk_substeps
         for k in range(N + 1):
             start = len(rows)
             if k < N:
-                x_next, x_sub = F(Xs[k], Us[k])
-                rows.append((Xs[k + 1] - x_next, np.zeros(nx), np.zeros(nx), True))
+                x_next, x_sub = F(Xs[k], Us[k], theta)
+                rows.append((Xs[k + 1] - x_next, "zero", 0))
                 gap_rows = 1
             else:
                 gap_rows = 0
+            env_k = P_.obstacle_env(p, k * self.h)
             if k == 0:
-                rows.append((Xs[0] - x0, np.zeros(nx), np.zeros(nx), True))
+                rows.append((Xs[0] - x0, "zero", 0))
             else:
-                rows.append(
-                    (
-                        self.state_set.function(Xs[k])[np.nonzero(node)[0].tolist()],
-                        s_lo[node],
-                        s_hi[node],
-                        False,
-                    )
-                )
+                rows.append((g_fn(Xs[k], env_k)[node_rows], "node", 0))
             if k < N:
                 if self.torque_set is not None:
-                    rows.append(
-                        (
-                            self.torque_set.function(Xs[k], Us[k]),
-                            self.torque_set.lower,
-                            self.torque_set.upper,
-                            False,
-                        )
-                    )
-                substeps = self.scenario.controller.rk_substeps
-                idx = np.nonzero(barrier)[0].tolist()
-                h_now = self.state_set.function(Xs[k])[idx] if idx else None
+                    rows.append((self.torque_set.function(Xs[k], Us[k]), "torque", 0))
+                h_now = g_fn(Xs[k], env_k)[idx] if idx else None
                 for j in range(substeps - 1):  # between the nodes
-                    g_sub = self.state_set.function(x_sub[:, j])
-                    rows.append((g_sub[np.nonzero(node)[0].tolist()], s_lo[node], s_hi[node], False))
+                    env_j = P_.obstacle_env(p, (k + (j + 1) / substeps) * self.h)
+                    g_sub = g_fn(x_sub[:, j], env_j)
+                    rows.append((g_sub[node_rows], "node", 0))
                     if idx:  # the barrier at the substep, with the decay of its fraction of h
                         gamma_j = 1 - (1 - gamma) ** ((j + 1) / substeps)
-                        rows.append(
-                            (
-                                g_sub[idx] - (1 - gamma_j) * h_now,
-                                gamma_j * s_lo[barrier],
-                                s_hi[barrier],
-                                False,
-                            )
-                        )
+                        rows.append((g_sub[idx] - (1 - gamma_j) * h_now, "barrier", j + 1))
                 if idx:  # (h_{k+1} - lo) >= (1 - gamma) (h_k - lo)
-                    h_next = self.state_set.function(x_next)[idx]
-                    rows.append((h_next - (1 - gamma) * h_now, gamma * s_lo[barrier], s_hi[barrier], False))
+                    h_next = g_fn(x_next, P_.obstacle_env(p, (k + 1) * self.h))[idx]
+                    rows.append((h_next - (1 - gamma) * h_now, "barrier", substeps))
                 e, du = Xs[k] - xd, Us[k] - ur
-                J += self.h * (e.T @ Qd @ e + du.T @ Rd @ du)
+                J += self.h * (ca.dot(q_w, e * e) + ca.dot(r_w, du * du))
             else:
                 eN = Xs[N] - xd
-                J += eN.T @ Pd @ eN
-                alpha = self.scenario.controller.weights.terminal_alpha
-                if alpha is not None:
-                    rows.append((eN.T @ Pd @ eN, np.array([-np.inf]), np.array([alpha]), False))
+                J += eN.T @ Pm @ eN
+                if cfg.terminal_alpha is not None:
+                    rows.append((eN.T @ Pm @ eN, "terminal", 0))
             sizes = [r[0].shape[0] for r in rows[start:]]
             ng_stage.append(sum(sizes[gap_rows:]))
+        self._row_blocks = [(tag, expr.shape[0], j) for expr, tag, j in rows]
         g = ca.vertcat(*[r[0] for r in rows])
-        lbg = np.concatenate([r[1] for r in rows])
-        ubg = np.concatenate([r[2] for r in rows])
-        eq = [r[3] for r in rows for _ in range(r[0].shape[0])]
-        return {"x": W, "p": p, "f": J, "g": g}, lbg, ubg, eq, ng_stage
+        eq = [r[1] == "zero" for r in rows for _ in range(r[0].shape[0])]
+        lbg, ubg = self._bounds()
+        return {"x": W, "p": p_in, "f": J, "g": g}, lbg, ubg, eq, ng_stage
 
-    def interval_constraints(self, margin: float) -> tuple[ca.Function, np.ndarray, np.ndarray]:
-        """(c(x, u), lower, upper): the path constraints over one interval run from (x, u).
+    def _state_bounds(self, margin: float) -> tuple[np.ndarray, np.ndarray]:
+        """The state constraints' bounds in the current limits, tightened by ``margin``."""
+        return self.state_set.with_limits(self.system, self.situation.limits).tightened(margin)
 
-        The state constraints at the interior substeps and at F(x, u), tightened by
-        ``margin`` (as ``backoff``, plainly: collisions as h >= 0, no barrier), and the
-        torques: what the plant meets over the next sampling period if the prediction
-        model is exact. A solver whose plan is only approximately admissible (``rti``)
-        checks its first input with it.
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lbg, ubg) of the transcription's rows for the current situation."""
+        s = self.situation
+        s_lo, s_hi = self._state_bounds(s.limits.backoff)
+        barrier = self._barrier
+        _, _, torque = input_constraints(self.system, s.limits, self.config.input_set)
+        substeps = self.config.rk_substeps
+        lows, highs = [], []
+        for tag, size, j in self._row_blocks:
+            if tag == "zero":
+                lo, hi = np.zeros(size), np.zeros(size)
+            elif tag == "node":
+                lo, hi = s_lo[~barrier], s_hi[~barrier]
+            elif tag == "torque":
+                lo, hi = torque.lower, torque.upper
+            elif tag == "barrier":
+                gamma_j = 1 - (1 - s.gamma) ** (j / substeps)
+                lo, hi = gamma_j * s_lo[barrier], s_hi[barrier]
+            else:  # terminal set
+                lo, hi = np.array([-np.inf]), np.array([self.config.terminal_alpha])
+            lows.append(lo)
+            highs.append(hi)
+        return np.concatenate(lows), np.concatenate(highs)
+
+    def _update_bounds(self) -> None:
+        self.lbg, self.ubg = self._bounds()
+        u_lo, u_hi, _ = input_constraints(self.system, self.situation.limits, self.config.input_set)
+        lbw, ubw = np.full(self.layout.nw, -np.inf), np.full(self.layout.nw, np.inf)
+        for k in range(self.N):
+            lbw[self.layout.u_index(k)], ubw[self.layout.u_index(k)] = u_lo, u_hi
+        self.lbw, self.ubw = lbw, ubw
+
+    def interval_constraints(self) -> ca.Function:
+        """c(x, u, p): the path constraints over one interval run from (x, u).
+
+        The state constraints at the interior substeps and at F(x, u) (the obstacles
+        where they will be then), and the torques: what the plant meets over the next
+        sampling period if the prediction model is exact. A solver whose plan is only
+        approximately admissible (``rti``) checks its first input with it, against
+        :meth:`interval_bounds`.
         """
         x, u = ca.SX.sym("x", self.system.nx), ca.SX.sym("u", self.system.nu)
-        x_next, x_sub = self.F(x, u)
+        p = ca.SX.sym("p", self.params.size)
+        theta = p[self.params["theta"]]
+        x_next, x_sub = self.F(x, u, theta)
         states = [x_sub[:, j] for j in range(x_sub.shape[1])] + [x_next]
-        lo, hi = self.state_set.tightened(margin)
-        rows = [self.state_set.function(s) for s in states]
-        lows, highs = [lo] * len(states), [hi] * len(states)
+        substeps = len(states)
+        rows = [
+            self.state_set.function(s, self.params.obstacle_env(p, (j + 1) / substeps * self.h))
+            for j, s in enumerate(states)
+        ]
         if self.torque_set is not None:
             rows.append(self.torque_set.function(x, u))
-            lows.append(self.torque_set.lower)
-            highs.append(self.torque_set.upper)
-        fn = ca.Function("interval_constraints", [x, u], [ca.vertcat(*rows)], ["x", "u"], ["c"])
-        return fn, np.concatenate(lows), np.concatenate(highs)
+        return ca.Function("interval_constraints", [x, u, p], [ca.vertcat(*rows)], ["x", "u", "p"], ["c"])
+
+    def interval_bounds(self, margin: float) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of :meth:`interval_constraints`: the state bounds tightened by ``margin``
+        (as ``backoff``, plainly: collisions as h >= 0, no barrier), and the torques'."""
+        lo, hi = self._state_bounds(margin)
+        states = self.config.rk_substeps
+        lows, highs = [lo] * states, [hi] * states
+        if self.torque_set is not None:
+            _, _, torque = input_constraints(self.system, self.situation.limits, self.config.input_set)
+            lows.append(torque.lower)
+            highs.append(torque.upper)
+        return np.concatenate(lows), np.concatenate(highs)
 
     def terminal_input(self, x: np.ndarray) -> np.ndarray:
         """u_f: the LQR terminal controller u_des - K e (the holding wrench without a Riccati P), in U."""
         u = self.u_hold.copy() if self.K is None else self.u_hold - self.K @ (x - self.x_des)
         lo, hi = self.lbw[self.layout.u_index(0)], self.ubw[self.layout.u_index(0)]
         return np.clip(u, lo, hi)
-
-    def parameters(self, x0: np.ndarray) -> np.ndarray:
-        """p for a measured state."""
-        return np.concatenate([x0, self.x_des, self.u_ref])
 
     def initial_guess(self, x0: np.ndarray) -> np.ndarray:
         """A cold start: hold the measured state with the holding wrench."""
@@ -355,6 +596,6 @@ class OptimalControlProblem:
         """Warm start: the previous plan shifted by one interval, the last input repeated."""
         X, U = self.layout.unpack(w)
         U = np.vstack([U[1:], U[-1:]])
-        X = np.vstack([X[1:], np.array(self.F(X[-1], U[-1])[0]).T])
+        X = np.vstack([X[1:], np.array(self.F(X[-1], U[-1], self.situation.theta)[0]).T])
         X[0] = x0
         return self.layout.pack(X, U)

@@ -1,11 +1,16 @@
 """The result file: one ``result.npz`` per run, complete and auditable, loadable with NumPy alone.
 
-Arrays (K recorded points, S samples, N agents, B collision bodies, Z obstacles):
+Arrays (K = 1 + S * record recorded points, S samples, N agents, B collision bodies,
+Z obstacles, C state constraint rows, T torque rows):
 ``t`` (K), ``x`` (K, nx), ``object_pose`` (K, 6), ``object_velocity`` (K, 6), ``q`` (K, n),
 ``ee_pose`` (K, N, 6), ``t_sample`` (S), ``u`` (S, nu), ``solve_time`` (S),
-``solver_status`` (S), ``fallback`` (S), ``iterations`` (S), ``body_center`` (K, B, 3),
-``body_shape`` (K, B, 3, 3), ``obstacle_center`` (Z, 3), ``obstacle_shape`` (Z, 3, 3), and
-``meta``, a JSON string (scenario, solver, version, layout, wall time, completeness).
+``solver_status`` (S), ``fallback`` (S), ``iterations`` (S), ``x_des`` (S, nx, the goal in
+force), ``u_lower``/``u_upper`` (S, nu), ``torque``/``torque_lower``/``torque_upper`` (S, T),
+``body_center`` (K, B, 3), ``body_shape`` (K, B, 3, 3), ``obstacle_center`` (K, Z, 3),
+``obstacle_shape`` (K, Z, 3, 3), ``constraint``/``constraint_lower``/``constraint_upper``
+(K, C), ``det_JJt`` (K, N), ``qdot`` (K, n), ``grasp_residual`` (K, 7 N), and ``meta``, a
+JSON string (the scenario as built, solver, version, layout, constraint and pair names,
+wall time, completeness).
 """
 
 from __future__ import annotations
@@ -32,10 +37,52 @@ ARRAYS = (
     "solver_status",
     "fallback",
     "iterations",
+    "x_des",
+    "u_lower",
+    "u_upper",
+    "torque",
+    "torque_lower",
+    "torque_upper",
     "body_center",
     "body_shape",
     "obstacle_center",
     "obstacle_shape",
+    "constraint",
+    "constraint_lower",
+    "constraint_upper",
+    "det_JJt",
+    "qdot",
+    "grasp_residual",
+)
+PER_POINT = (
+    "x",
+    "object_pose",
+    "object_velocity",
+    "q",
+    "ee_pose",
+    "body_center",
+    "body_shape",
+    "obstacle_center",
+    "obstacle_shape",
+    "constraint",
+    "constraint_lower",
+    "constraint_upper",
+    "det_JJt",
+    "qdot",
+    "grasp_residual",
+)
+PER_SAMPLE = (
+    "u",
+    "solve_time",
+    "solver_status",
+    "fallback",
+    "iterations",
+    "x_des",
+    "u_lower",
+    "u_upper",
+    "torque",
+    "torque_lower",
+    "torque_upper",
 )
 
 
@@ -91,10 +138,10 @@ def load_result(path: str | Path) -> Result:
         arrays = {k: data[k] for k in ARRAYS}
         meta = json.loads(str(data["meta"]))
     K, S = len(arrays["t"]), len(arrays["t_sample"])
-    for k in ("x", "object_pose", "object_velocity", "q", "ee_pose", "body_center", "body_shape"):
+    for k in PER_POINT:
         if len(arrays[k]) != K:
             raise ValueError(f"{path}: {k} has {len(arrays[k])} rows, t has {K}")
-    for k in ("u", "solve_time", "solver_status", "fallback", "iterations"):
+    for k in PER_SAMPLE:
         if len(arrays[k]) != S:
             raise ValueError(f"{path}: {k} has {len(arrays[k])} rows, t_sample has {S}")
     return Result(arrays, meta)

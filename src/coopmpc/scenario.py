@@ -1,17 +1,18 @@
-"""Scenario files: schema, validation, built-in scenarios, and the System they describe.
+"""Scenario files: schema, validation and the built-in scenarios. Data only.
 
 A scenario is data (YAML): agents, object, grasps, obstacles, initial and desired
 states, bounds, weights, horizon and sampling period. :func:`load_scenario` reads a
-built-in scenario by name or a file by path and validates it; every rejection names
-the field and what is wrong. See ``docs/scenarios.md`` for the format.
+built-in scenario by name or a file by path and validates its schema; every rejection
+names the field and what is wrong. :func:`coopmpc.build.build` turns a scenario into
+the model and problem (and checks its physics). See ``docs/scenarios.md`` for the format.
 """
 
 from __future__ import annotations
 
-from functools import cached_property
+import copy
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import Annotated, Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -27,12 +28,8 @@ from pydantic import (
 )
 
 from coopmpc.geometry import ellipsoid_shape, euler_to_rotation
-from coopmpc.object import Body, RigidObject
-from coopmpc.robots import Chain, Joint, Link, base_joints, resolve_urdf, urdf_joints, urdf_links
-from coopmpc.system import Agent, Grasp, System, selection_matrix
-
-if TYPE_CHECKING:
-    from coopmpc.constraints import ConstraintSet
+from coopmpc.robots import Link
+from coopmpc.system import selection_matrix
 
 Vec3 = tuple[float, float, float]
 
@@ -41,7 +38,7 @@ class ScenarioError(ValueError):
     """A scenario was rejected; the message names the field and the fix."""
 
 
-def _spd(matrix: Any, field: str, allow_psd: bool = False) -> np.ndarray:
+def spd_matrix(matrix: Any, field: str, allow_psd: bool = False) -> np.ndarray:
     """Accept a 3x3 matrix or a 3-vector diagonal; check symmetric positive (semi)definite."""
     A = np.array(matrix, dtype=float)
     if A.shape == (3,):
@@ -58,7 +55,7 @@ def _spd(matrix: Any, field: str, allow_psd: bool = False) -> np.ndarray:
 
 
 def _check_spd_inertia(v: Any) -> Any:
-    _spd(v, "inertia")
+    spd_matrix(v, "inertia")
     return v
 
 
@@ -81,12 +78,12 @@ class Inertial(Strict):
     @field_validator("inertia")
     @classmethod
     def _inertia_psd(cls, v: Any) -> Any:
-        _spd(v, "inertia", allow_psd=True)
+        spd_matrix(v, "inertia", allow_psd=True)
         return v
 
     def link(self, name: str) -> Link:
         """As a :class:`Link`."""
-        return Link(name, self.mass, self.com, tuple(map(tuple, _spd(self.inertia, "inertia", True))))
+        return Link(name, self.mass, self.com, tuple(map(tuple, spd_matrix(self.inertia, "inertia", True))))
 
 
 class Origin(Strict):
@@ -178,9 +175,10 @@ class BodySpec(EllipsoidSpec):
 
 
 class ObstacleSpec(EllipsoidSpec):
-    """A static ellipsoidal obstacle O_z."""
+    """An ellipsoidal obstacle O_z; ``velocity`` moves its centre at a constant rate [m/s]."""
 
     name: str
+    velocity: Vec3 = (0.0, 0.0, 0.0)
 
 
 FromUrdf = Literal["urdf"]
@@ -206,8 +204,16 @@ class AgentSpec(Strict):
     arm: ArmSpec
     body: BodySpec
     grasp: GraspSpec
-    q0: list[float]
-    q_des: list[float]
+    q0: list[float] | Literal["auto"] = Field(
+        description="initial joints, or 'auto': inverse kinematics from the grasp and object_pose0"
+    )
+    q_des: list[float] | Literal["auto"] = Field(
+        description="desired joints, or 'auto': inverse kinematics from the grasp and object_pose_des, "
+        "seeded by the start's formation moved with the object"
+    )
+    q_seed: list[float] | None = Field(
+        None, description="where the inverse kinematics of q0: auto starts (default: arms mid-range)"
+    )
     bounds: Bounds
     det_min: float = Field(gt=0, description="epsilon of |det(J J^T)| >= epsilon")
     resolution: Literal["inertia"] | list[float] = Field(
@@ -226,10 +232,12 @@ class AgentSpec(Strict):
 
 
 class ObjectSpec(Strict):
-    """The grasped object."""
+    """The grasped object: mass, inertia about its centre of mass, the centre of mass in the
+    object frame (default at its origin, as in the paper) and its bounding ellipsoid."""
 
     mass: float = Field(gt=0)
     inertia: SpdInertia
+    com: Vec3 = (0.0, 0.0, 0.0)
     body: EllipsoidSpec
 
 
@@ -270,6 +278,11 @@ class ControllerSpec(Strict):
     )
     collision_decay: float | None = Field(
         None, gt=0, le=1, description="gamma of the barrier h(x_{k+1}) >= (1 - gamma) h(x_k); null: h >= 0"
+    )
+    parametric: bool = Field(
+        True,
+        description="the situation (goal, obstacles, load, weights) as runtime parameters of the generated "
+        "code; false compiles it in as constants (one compile per situation)",
     )
 
     @model_validator(mode="after")
@@ -313,6 +326,11 @@ class Scenario(Strict):
             v = getattr(self, name)
             if v is not None and len(v) != m:
                 raise ValueError(f"{name} has {len(v)} entries; the task {self.task} has {m}")
+        names = [a.name for a in self.agents]
+        for label, group in (("agents", names), ("obstacles", [o.name for o in self.obstacles])):
+            dup = sorted({n for n in group if group.count(n) > 1})
+            if dup:
+                raise ValueError(f"{label}: the names {dup} are used more than once; give each a unique name")
         nu = m * len(self.agents)
         w = self.controller.weights
         for key, size in (("Q", 2 * m + self.nq), ("R", nu), ("P", 2 * m + self.nq)):
@@ -331,12 +349,14 @@ class Scenario(Strict):
                     f"{where}: {n} joint coordinates but {m} task coordinates; an agent needs at least as "
                     "many joints as task coordinates"
                 )
-            nq = n if n is not None else len(a.q0)
+            given = [v for v in (a.q0, a.q_des, a.q_seed) if isinstance(v, list)]
+            nq = n if n is not None else (len(given[0]) if given else len(a.bounds.qdot_max))
             if a.resolution != "inertia" and len(a.resolution) != nq:
                 raise ValueError(f"{where}.resolution has {len(a.resolution)} weights; it needs {nq}")
-            for key in ("q0", "q_des"):
-                if len(getattr(a, key)) != nq:
-                    raise ValueError(f"{where}.{key} has {len(getattr(a, key))} entries; it needs {nq}")
+            for key in ("q0", "q_des", "q_seed"):
+                v = getattr(a, key)
+                if isinstance(v, list) and len(v) != nq:
+                    raise ValueError(f"{where}.{key} has {len(v)} entries; it needs {nq}")
             for key, size in (("q_lower", nq), ("q_upper", nq), ("qdot_max", nq), ("u_max", m)):
                 if len(getattr(a.bounds, key)) != size:
                     raise ValueError(
@@ -347,103 +367,50 @@ class Scenario(Strict):
     @property
     def nq(self) -> int:
         """Total number of joint coordinates."""
-        return sum(len(a.q0) for a in self.agents)
+        return sum(len(a.bounds.qdot_max) for a in self.agents)
 
-    @cached_property
-    def state_set(self) -> ConstraintSet:
-        """The state constraints of the scenario's system (built once, shared by the validation,
-        the OCP and the audit)."""
-        from coopmpc.constraints import state_constraints  # noqa: PLC0415 (constraints need System)
+    def with_changes(self, changes: dict[str, Any]) -> Scenario:
+        """A copy with some fields replaced, validated again.
 
-        return state_constraints(self, self.system)
+        Keys are dotted field paths, list entries by index: ``{"obstacles.0.center": [5, 4, 1],
+        "object.mass": 0.5, "controller.horizon": 0.5}``. A path that does not exist is
+        rejected (:class:`ScenarioError` naming it).
+        """
+        data = self.model_dump(mode="json")
+        for path, value in changes.items():
+            set_field(data, path, value)
+        return parse_scenario(data, f"{self.name} with changes {sorted(changes)}")
 
-    @cached_property
-    def system(self) -> System:
-        """The coupled model this scenario describes (built once)."""
-        return build_system(self)
-
-    def x0(self) -> np.ndarray:
-        """Initial state [x_O, v_O, q]."""
-        v0 = self.object_velocity0 or [0.0] * len(self.task)
-        return self.system.state(self.object_pose0, v0, np.concatenate([a.q0 for a in self.agents]))
-
-    def x_des(self) -> np.ndarray:
-        """Desired state [x_O_des, 0, q_des]."""
-        q = np.concatenate([a.q_des for a in self.agents])
-        return self.system.state(self.object_pose_des, np.zeros(len(self.task)), q)
-
-    def _bound(self, key: str, attribute: str, missing: float) -> np.ndarray:
-        """Stacked bounds ``key`` of every agent, ``urdf`` entries read from the joints' ``attribute``."""
-        out = []
-        for spec, agent in zip(self.agents, self.system.agents, strict=True):
-            for k, v in enumerate(getattr(spec.bounds, key)):
-                if v == "urdf":
-                    joint = agent.chain.moving[k]
-                    v = getattr(joint, attribute)
-                    if v is None:
-                        raise ScenarioError(
-                            f"agent '{spec.name}' bounds.{key}[{k}] is 'urdf' but joint '{joint.name}' has "
-                            "no such limit in a URDF: give a number"
-                        )
-                out.append(missing if v is None else float(v))
-        return np.array(out)
-
-    def q_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Stacked joint bounds (inf where unbounded)."""
-        return self._bound("q_lower", "lower", -np.inf), self._bound("q_upper", "upper", np.inf)
-
-    def qdot_max(self) -> np.ndarray:
-        """Stacked joint speed bounds."""
-        return self._bound("qdot_max", "velocity", np.inf)
+    def requires(self) -> list[str]:
+        """What this scenario needs beyond the default install (``robots``: URDF robot models)."""
+        urdfs = [a.arm.urdf for a in self.agents if a.arm.urdf]
+        return ["robots"] if any(u.startswith("package://") for u in urdfs) else []
 
 
-def _agent(spec: AgentSpec, gravity: Vec3, base_dir: Path) -> Agent:
-    urdf = resolve_urdf(spec.arm.urdf, base_dir) if spec.arm.urdf is not None else None
-    if spec.base.mass is not None:
-        base_link = Link(
-            "base", spec.base.mass, (0.0, 0.0, 0.0), tuple(map(tuple, _spd(spec.base.inertia, "inertia")))
-        )
-    elif urdf is not None:
-        root = urdf_links(urdf).get(spec.arm.root)
-        if root is None:
-            raise ScenarioError(f"agent '{spec.name}' arm.root '{spec.arm.root}' is not a link of {urdf}")
-        base_link = Link("base", root.mass, root.com, root.inertia)
-    else:
-        raise ScenarioError(f"agent '{spec.name}' base.mass is null: that needs a URDF arm (arm.urdf)")
-    joints = base_joints(list(spec.base.dofs), base_link)
-    joints.append(
-        Joint("mount", "fixed", Link("mount"), origin_xyz=spec.base.mount.xyz, origin_rpy=spec.base.mount.rpy)
-    )
-    if urdf is None:
-        for j in spec.arm.joints:
-            joints.append(Joint(j.name, j.type, j.link.link(j.name), j.axis, j.origin.xyz, j.origin.rpy))
-    else:
-        joints += urdf_joints(urdf, spec.arm.root, spec.arm.tip)
-    chain = Chain(tuple(joints), spec.arm.tool.xyz, spec.arm.tool.rpy, gravity)
-    frame = spec.body.frame
-    if frame not in chain.frame_names():
-        raise ScenarioError(
-            f"agent '{spec.name}' body.frame '{frame}' is not a frame of the agent; "
-            f"choose one of {chain.frame_names()}"
-        )
-    resolution = spec.resolution if spec.resolution == "inertia" else tuple(spec.resolution)
-    return Agent(
-        spec.name, chain, Body(frame, spec.body.center, tuple(map(tuple, spec.body.shape))), resolution
-    )
-
-
-def build_system(scenario: Scenario, base_dir: Path | None = None) -> System:
-    """The :class:`System` of a scenario."""
-    base_dir = base_dir or Path.cwd()
-    obj = RigidObject(
-        scenario.object.mass,
-        tuple(map(tuple, _spd(scenario.object.inertia, "inertia"))),
-        Body("object", scenario.object.body.center, tuple(map(tuple, scenario.object.body.shape))),
-        scenario.gravity,
-    )
-    agents = [_agent(a, scenario.gravity, base_dir) for a in scenario.agents]
-    grasps = [Grasp(a.grasp.xyz, a.grasp.euler) for a in scenario.agents]
-    return System(obj, agents, grasps, tuple(scenario.task))
+def set_field(data: dict, path: str, value: Any) -> None:
+    """Set ``data`` at a dotted path (``obstacles.0.center``), the containers along it existing."""
+    keys = path.split(".")
+    node: Any = data
+    for depth, key in enumerate(keys):
+        where = ".".join(keys[: depth + 1])
+        last = depth == len(keys) - 1
+        if isinstance(node, list):
+            if not key.lstrip("-").isdigit() or not -len(node) <= int(key) < len(node):
+                raise ScenarioError(
+                    f"change {path!r}: {where} is not an index of a list of {len(node)} entries"
+                )
+            key = int(key)
+        elif isinstance(node, dict):
+            if key not in node and not last:
+                raise ScenarioError(f"change {path!r}: {where} is not a field")
+        else:
+            raise ScenarioError(
+                f"change {path!r}: {'.'.join(keys[:depth])} is a value, not a field with parts"
+            )
+        if last:
+            node[key] = copy.deepcopy(value)
+        else:
+            node = node[key]
 
 
 def builtin_scenarios() -> list[str]:
@@ -461,18 +428,49 @@ def _format_validation(e: ValidationError, source: str) -> str:
     return "\n".join(lines)
 
 
+def _absolute_urdf_paths(data: dict, base_dir: Path) -> dict:
+    """The data with relative URDF paths made absolute (from the file's folder): a scenario
+    recorded in a result then loads from any working directory. ``package://`` paths stay."""
+    agents = data.get("agents")
+    if not isinstance(agents, list):
+        return data
+    data = dict(data, agents=[copy.copy(a) for a in agents])
+    for agent in data["agents"]:
+        arm = agent.get("arm") if isinstance(agent, dict) else None
+        urdf = arm.get("urdf") if isinstance(arm, dict) else None
+        if isinstance(urdf, str) and not urdf.startswith("package://") and not Path(urdf).is_absolute():
+            agent["arm"] = dict(arm, urdf=str((base_dir / urdf).resolve()))
+    return data
+
+
 def parse_scenario(data: dict, source: str = "<dict>", base_dir: Path | None = None) -> Scenario:
-    """Validate scenario data (schema, then physics) and return the :class:`Scenario`."""
+    """Validate scenario data (its schema) and return the :class:`Scenario`.
+
+    Relative URDF paths are taken from ``base_dir`` (default: the working directory) and
+    stored absolute. The physics (grasps, start and goal clear of the obstacles and within
+    the bounds) is checked when the scenario is built (:func:`coopmpc.build.build`).
+    """
+    if isinstance(data, dict):
+        data = _absolute_urdf_paths(data, base_dir or Path.cwd())
     try:
-        scenario = Scenario.model_validate(data)
+        return Scenario.model_validate(data)
     except ValidationError as e:
         raise ScenarioError(_format_validation(e, source)) from None
-    try:
-        scenario.__dict__["system"] = build_system(scenario, base_dir)
-    except (ValueError, OSError) as e:
-        raise ScenarioError(f"scenario {source} is invalid:\n  {e}") from None
-    check_physics(scenario, source)
-    return scenario
+
+
+def _builtin_file(name: str):
+    ref = resources.files("coopmpc") / "scenarios" / f"{name}.yaml"
+    if not ref.is_file():
+        raise ScenarioError(
+            f"no built-in scenario '{name}'; built-in ones are {builtin_scenarios()}, "
+            "or give the path of a .yaml file"
+        )
+    return ref
+
+
+def builtin_text(name: str) -> str:
+    """The YAML text of a built-in scenario (to start a file of one's own)."""
+    return _builtin_file(name).read_text()
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -483,12 +481,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             raise ScenarioError(f"scenario file {path} does not exist")
         text, base_dir, source = path.read_text(), path.parent.resolve(), str(path)
     else:
-        ref = resources.files("coopmpc") / "scenarios" / f"{name_or_path}.yaml"
-        if not ref.is_file():
-            raise ScenarioError(
-                f"no built-in scenario '{name_or_path}'; built-in ones are {builtin_scenarios()}, "
-                "or give the path of a .yaml file"
-            )
+        ref = _builtin_file(str(name_or_path))
         text, base_dir, source = ref.read_text(), Path(str(ref)).parent, f"'{name_or_path}'"
     try:
         data = yaml.safe_load(text)
@@ -497,38 +490,3 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     if not isinstance(data, dict):
         raise ScenarioError(f"scenario {source} must be a YAML mapping of fields")
     return parse_scenario(data, source, base_dir)
-
-
-GRASP_TOLERANCE = 1e-4
-
-
-def check_physics(scenario: Scenario, source: str = "") -> None:
-    """Reject states inconsistent with the grasps, in an obstacle, or at a singularity or bound."""
-    from coopmpc.constraints import state_constraint_report  # noqa: PLC0415 (constraints need System)
-
-    system = scenario.system
-    problems = []
-    for label, x in (("initial", scenario.x0()), ("desired", scenario.x_des())):
-        r = np.array(system.grasp_residual(x)).reshape(system.n_agents, -1)
-        for i, a in enumerate(scenario.agents):
-            err = float(np.linalg.norm(r[i]))
-            if err > GRASP_TOLERANCE:
-                key = "q0" if label == "initial" else "q_des"
-                q_fix, res = system.inverse_kinematics(
-                    scenario.object_pose0 if label == "initial" else scenario.object_pose_des,
-                    x[2 * system.m :],
-                )
-                hint = (
-                    f"; joints consistent with the object pose would be "
-                    f"{np.round(q_fix[system.q_slices[i]], 6).tolist()}"
-                    if res < 1e-9
-                    else ""
-                )
-                problems.append(
-                    f"agents[{i}] ({a.name}).{key}: the {label} state is not consistent with the grasp: "
-                    f"residual {err:.3g} (tolerance {GRASP_TOLERANCE}){hint}"
-                )
-        for msg in state_constraint_report(scenario, x):
-            problems.append(f"{label} state: {msg}")
-    if problems:
-        raise ScenarioError(f"scenario {source} is invalid:\n  " + "\n  ".join(problems))

@@ -12,6 +12,7 @@ translations with no, one, or all three rotations.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -24,6 +25,7 @@ from coopmpc.geometry import (
     skew,
 )
 from coopmpc.object import (
+    OBJECT_PARAMETERS,
     Body,
     RigidObject,
     object_dynamics,
@@ -130,6 +132,13 @@ class System:
     ``f(x, u)``, ``coupled(x) -> (M~, C~, g~, G, G_dot)``, ``energy(x)``, ``ee_pose(q)``,
     ``grasp_residual(x)``, ``bodies(x)``, ``manipulability(q)``, ``qdot(x)``,
     ``agent_terms[i](q_i, qdot_i)``.
+
+    The object's inertial parameters theta (:data:`coopmpc.object.OBJECT_PARAMETERS`: mass,
+    centre of mass, inertia) are runtime parameters: ``f_param(x, u, theta)``,
+    ``coupled_param(x, theta)`` and ``energy_param(x, theta)`` take them, and ``f``,
+    ``coupled`` and ``energy`` are the same functions at the nominal ``theta_nominal``
+    (the object the System was built with). Everything else (the agents, the grasps, the
+    bounding bodies, the task) is the structure, fixed at construction.
     """
 
     def __init__(
@@ -221,6 +230,8 @@ class System:
         m, S = self.m, ca.DM(self.S)
         x = ca.SX.sym("x", self.nx)
         u = ca.SX.sym("u", self.nu)
+        theta = ca.SX.sym("theta", len(OBJECT_PARAMETERS))
+        obj = self.object.symbolic(theta)
         x_O, v_O, q = self.split(x)
         p_O, eta_O = self.full_pose(x_O)
         R_O = euler_to_rotation(eta_O)
@@ -282,14 +293,14 @@ class System:
             bodies_P.append(P)
             bodies_Q.append(fb.R @ ca.DM(np.linalg.inv(agent.body.shape)) @ fb.R.T)
             manip.append(ca.det(J @ J.T))
-        c, P = object_ellipsoid(self.object, p_O, eta_O)
+        c, P = object_ellipsoid(obj, p_O, eta_O)
         bodies_c.append(c)
         bodies_P.append(P)
         bodies_Q.append(R_O @ ca.DM(np.linalg.inv(self.object.body.shape)) @ R_O.T)
         G = grasp_matrix(Gs)
         G_dot = grasp_matrix(G_dots)
         M_bar, C_bar, g_bar = ca.diagcat(*Ms), ca.diagcat(*Cs), ca.vertcat(*gs)
-        M_O6, C_O6, g_O6 = object_dynamics(self.object, eta_O, v6[3:])
+        M_O6, C_O6, g_O6 = object_dynamics(obj, eta_O, v6[3:])
         M_O, C_O, g_O = S @ M_O6 @ S.T, S @ C_O6 @ S.T, S @ g_O6
         M_t = M_O + G.T @ M_bar @ G  # eq. coupled terms_M
         C_t = C_O + G.T @ M_bar @ G_dot + G.T @ C_bar @ G
@@ -298,17 +309,28 @@ class System:
         f1 = ca.solve(J_Or, v_O)
         f2 = ca.solve(M_O + M_eff, Gt_u - C_O @ v_O - g_O - bias)
         f3 = ca.vertcat(*qdots)
-        energy += object_energy(self.object, p_O, eta_O, v6)
-        self.x_sym, self.u_sym = x, u
-        self.f_expr = ca.vertcat(f1, f2, f3)
+        energy += object_energy(obj, p_O, eta_O, v6)
+        self.x_sym, self.u_sym, self.theta_sym = x, u, theta
+        self.theta_nominal = self.object.parameters()
+        f_expr = ca.vertcat(f1, f2, f3)
         # jac_penalty 0: derivatives of calls to f (in the MX transcription) go through its one
         # Jacobian, not through forward/reverse functions for each number of directions: 13x
         # less generated code for two 11-joint agents (229 -> 17 MB for IPOPT's jac_g)
-        self.f = ca.Function("f", [x, u], [self.f_expr], ["x", "u"], ["xdot"], CALL_DERIVATIVES)
-        self.coupled = ca.Function(
-            "coupled", [x], [M_t, C_t, g_t, G, G_dot], ["x"], ["M", "C", "g", "G", "G_dot"]
+        self.f_param = ca.Function(
+            "f", [x, u, theta], [f_expr], ["x", "u", "theta"], ["xdot"], CALL_DERIVATIVES
         )
-        self.energy = ca.Function("energy", [x], [energy], ["x"], ["E"])
+        self.coupled_param = ca.Function(
+            "coupled", [x, theta], [M_t, C_t, g_t, G, G_dot], ["x", "theta"], ["M", "C", "g", "G", "G_dot"]
+        )
+        self.energy_param = ca.Function("energy", [x, theta], [energy], ["x", "theta"], ["E"])
+        nominal = ca.DM(self.theta_nominal)
+        f_nom, M_n, C_n, g_n, E_n = ca.substitute([f_expr, M_t, C_t, g_t, energy], [theta], [nominal])
+        self._f_param_expr = f_expr
+        self.f = ca.Function("f", [x, u], [f_nom], ["x", "u"], ["xdot"], CALL_DERIVATIVES)
+        self.coupled = ca.Function(
+            "coupled", [x], [M_n, C_n, g_n, G, G_dot], ["x"], ["M", "C", "g", "G", "G_dot"]
+        )
+        self.energy = ca.Function("energy", [x], [E_n], ["x"], ["E"])
         self.qdot = ca.Function("qdot", [x], [f3], ["x"], ["qdot"])
         self.grasp_residual = ca.Function("grasp_residual", [x], [ca.vertcat(*residuals)], ["x"], ["r"])
         ee = [ca.vertcat(p, rotation_to_euler(R)) for p, R in zip(p_Es, R_Es, strict=False)]
@@ -333,6 +355,12 @@ class System:
             self._ik.append(ca.Function(f"ik_{i}", [xo, qi], [r, ca.jacobian(r, qi)]))
 
     # ------------------------------------------------------------------ numeric helpers
+    @cached_property
+    def jacobians(self) -> ca.Function:
+        """(x, u, theta) -> (df/dx, df/du), built on first use."""
+        x, u, theta, f = self.x_sym, self.u_sym, self.theta_sym, self._f_param_expr
+        return ca.Function("AB", [x, u, theta], [ca.jacobian(f, x), ca.jacobian(f, u)])
+
     @property
     def n_bodies(self) -> int:
         """Collision bodies: one per agent, then the object."""
@@ -374,11 +402,13 @@ class System:
             worst = max(worst, float(np.linalg.norm(np.array(fn(x_O, qi)[0]))))
         return q, worst
 
-    def holding_wrench(self, x: np.ndarray) -> np.ndarray:
+    def holding_wrench(self, x: np.ndarray, theta: np.ndarray | None = None) -> np.ndarray:
         """u_des: the minimum-norm wrench with G^T u = g~ that holds the state at rest.
 
         Load sharing: of all u with G^T u = g~ (the null space of G^T is the internal
-        forces), the one of least Euclidean norm, u = G (G^T G)^-1 g~.
+        forces), the one of least Euclidean norm, u = G (G^T G)^-1 g~. ``theta``: the
+        object's inertial parameters (default: the nominal ones).
         """
-        _, _, g_t, G, _ = (np.array(v) for v in self.coupled(x))
+        theta = self.theta_nominal if theta is None else theta
+        _, _, g_t, G, _ = (np.array(v) for v in self.coupled_param(x, theta))
         return (G @ np.linalg.solve(G.T @ G, g_t)).ravel()

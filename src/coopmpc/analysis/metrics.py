@@ -2,7 +2,9 @@
 
 Collisions are judged with the *exact* signed distance between the bounding
 ellipsoids (:func:`coopmpc.geometry.ellipsoid_signed_distance`), not with the
-controller's conservative condition, so a reported clearance is in metres.
+controller's conservative condition, so a reported clearance is in metres. Everything
+is computed from the result file alone (it records the constraint values and bounds
+at every point), from any working directory, without rebuilding the model.
 """
 
 from __future__ import annotations
@@ -11,15 +13,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from coopmpc.constraints import (
-    COLLISION_KINDS,
-    collision_pairs,
-    input_constraints,
-    pair_name,
-)
+from coopmpc.constraints import COLLISION_KINDS
 from coopmpc.geometry import ellipsoid_signed_distance
 from coopmpc.result import Result
-from coopmpc.scenario import Scenario, parse_scenario
 
 POSITION_TOL = 0.01  # m
 ANGLE_TOL = 0.01  # rad
@@ -71,103 +67,99 @@ class Metrics:
         return d
 
 
-def scenario_of(result: Result) -> Scenario:
-    """The scenario a result was computed from (as recorded in its meta)."""
-    return parse_scenario(result.meta["scenario"], "recorded in the result")
-
-
-def _pose_errors(result: Result, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    task = scenario.task
-    x_O = result.x[:, : len(task)]
-    err = x_O - np.asarray(scenario.object_pose_des)
+def _pose_errors(result: Result) -> tuple[np.ndarray, np.ndarray]:
+    """Position and largest angle error of the object against the goal in force at each point."""
+    task = result.meta["task"]
+    m = len(task)
+    x_des = goal_at_points(result)[:, :m]
+    err = result.x[:, :m] - x_des
     pos = [k for k, c in enumerate(task) if c in ("x", "y", "z")]
     rot = [k for k, c in enumerate(task) if c in ("phi", "theta", "psi")]
     if rot:
         err[:, rot] = (err[:, rot] + np.pi) % (2 * np.pi) - np.pi
-    p_err = np.linalg.norm(err[:, pos], axis=1) if pos else np.zeros(len(x_O))
-    a_err = np.max(np.abs(err[:, rot]), axis=1) if rot else np.zeros(len(x_O))
+    p_err = np.linalg.norm(err[:, pos], axis=1) if pos else np.zeros(len(err))
+    a_err = np.max(np.abs(err[:, rot]), axis=1) if rot else np.zeros(len(err))
     return p_err, a_err
 
 
-def clearances(result: Result, scenario: Scenario) -> dict[str, np.ndarray]:
+def goal_at_points(result: Result) -> np.ndarray:
+    """x_des (K, nx) in force at every recorded point (the goal may change during a run)."""
+    K, S = len(result.t), len(result.t_sample)
+    if S == 0:
+        return np.tile(np.asarray(result.meta["x_des"], float), (K, 1))
+    record = int(result.meta.get("record_per_sample", 10))
+    owner = np.clip((np.arange(K) - 1) // record, 0, S - 1)
+    return result.x_des[owner]
+
+
+def clearances(result: Result) -> dict[str, np.ndarray]:
     """Exact signed distance (m) of every constrained pair at every recorded point."""
     out = {}
     C, P = result.body_center, result.body_shape
-    for pair in collision_pairs(scenario):
-        _, a, b, z = pair
+    for name, a, b, z in result.meta["collision_pairs"]:
         if z is not None:
-            cb = np.broadcast_to(result.obstacle_center[z], C[:, a].shape)
-            Pb = np.broadcast_to(result.obstacle_shape[z], P[:, a].shape)
+            cb, Pb = result.obstacle_center[:, z], result.obstacle_shape[:, z]
         else:
             cb, Pb = C[:, b], P[:, b]
-        out[pair_name(scenario, pair)] = ellipsoid_signed_distance(C[:, a], P[:, a], cb, Pb)
+        out[name] = ellipsoid_signed_distance(C[:, a], P[:, a], cb, Pb)
     return out
 
 
-def compute_metrics(result: Result, scenario: Scenario | None = None) -> Metrics:
+def compute_metrics(result: Result) -> Metrics:
     """Audit a result: errors, convergence, clearances, singularity margins, bounds, solver."""
-    scenario = scenario or scenario_of(result)
-    system = scenario.system
+    meta = result.meta
     K = len(result.t)
-    p_err, a_err = _pose_errors(result, scenario)
+    p_err, a_err = _pose_errors(result)
     inside = (p_err <= POSITION_TOL) & (a_err <= ANGLE_TOL)
     converged = bool(result.complete and K and inside[-1])
     t_conv = None
     if K and inside[-1]:
         outside = np.nonzero(~inside)[0]
         t_conv = float(result.t[outside[-1] + 1]) if len(outside) else float(result.t[0])
-    cs = scenario.state_set
-    G = np.array(cs.function.map(K)(result.x.T)).T if K else np.zeros((0, len(cs.names)))
-    bad = (G < cs.lower) | (G > cs.upper)
-    collision = np.array([k in COLLISION_KINDS for k in cs.kinds])
-    # collisions are audited exactly, not with the conservative condition
+    names, kinds = meta["constraint_names"], meta["constraint_kinds"]
+    G, lower, upper = result.constraint, result.constraint_lower, result.constraint_upper
+    bad = (G < lower) | (G > upper)
+    collision = np.array([k in COLLISION_KINDS for k in kinds], bool)
+    # collisions are audited exactly, not with the constraint function of the OCP
     bad[:, collision] = False
-    clear = clearances(result, scenario) if K else {}
-    violations = {name: int(np.sum(bad[:, k])) for k, name in enumerate(cs.names) if bad[:, k].any()}
+    clear = clearances(result) if K else {}
+    violations = {name: int(np.sum(bad[:, k])) for k, name in enumerate(names) if bad[:, k].any()}
     exact_bad = np.zeros(K, bool)
     for name, d in clear.items():
         if np.any(d < 0):
             violations[f"collision {name}"] = int(np.sum(d < 0))
             exact_bad |= d < 0
     violation_points = int(np.sum(bad.any(axis=1) | exact_bad))
-    det = np.array(system.manipulability.map(K)(result.q.T)).T if K else np.zeros((0, system.n_agents))
-    qdot = np.array(system.qdot.map(K)(result.x.T)).T if K else np.zeros((0, system.nq))
-    names_q = system.state_names[2 * system.m :]
-    u_max = np.concatenate([a.bounds.u_max for a in scenario.agents])
+    agents = [n for n, kind in zip(meta["body_names"], meta["body_kinds"], strict=True) if kind == "agent"]
+    names_q = meta["state_names"][2 * len(meta["task"]) :]
     u = result.u
-    torque_violations = 0
-    _, _, torque_set = input_constraints(scenario, system)
-    if torque_set is not None and len(u):
-        record = int(result.meta.get("record_per_sample", 10))
-        x_at_samples = result.x[: len(u) * record : record]
-        tau = np.array(torque_set.function.map(len(u))(x_at_samples.T, u.T)).T
-        torque_violations = int(np.sum((tau < torque_set.lower - 1e-9) | (tau > torque_set.upper + 1e-9)))
-        u_max = np.full_like(u_max, np.inf)  # the box does not apply; the torques are bounded instead
-    res = np.array(system.grasp_residual.map(K)(result.x.T)).T if K else np.zeros((0, 1))
+    u_violations = int(np.sum((u < result.u_lower - 1e-9) | (u > result.u_upper + 1e-9))) if len(u) else 0
+    tau = result.torque
+    u_violations += int(np.sum((tau < result.torque_lower - 1e-9) | (tau > result.torque_upper + 1e-9)))
     st = result.solve_time
     notes = []
     if not result.complete:
-        notes.append(f"run incomplete: {result.meta.get('status')}")
+        notes.append(f"run incomplete: {meta.get('status')}")
     return Metrics(
         complete=result.complete,
-        status=str(result.meta.get("status")),
+        status=str(meta.get("status")),
         final_position_error=float(p_err[-1]) if K else float("nan"),
         final_angle_error=float(a_err[-1]) if K else float("nan"),
         converged=converged,
         time_to_converge=t_conv,
         min_clearance={k: float(v.min()) for k, v in clear.items()},
-        min_det_JJt={a.name: float(det[:, i].min()) for i, a in enumerate(scenario.agents)} if K else {},
+        min_det_JJt={a: float(result.det_JJt[:, i].min()) for i, a in enumerate(agents)} if K else {},
         max_abs_u=float(np.abs(u).max()) if len(u) else 0.0,
-        u_bound_violations=(int(np.sum(np.abs(u) > u_max + 1e-9)) if len(u) else 0) + torque_violations,
-        max_abs_qdot={n: float(np.abs(qdot[:, k]).max()) for k, n in enumerate(names_q)} if K else {},
+        u_bound_violations=u_violations,
+        max_abs_qdot={n: float(np.abs(result.qdot[:, k]).max()) for k, n in enumerate(names_q)} if K else {},
         violations=violations,
         violation_points=violation_points,
-        max_grasp_residual=float(np.abs(res).max()) if K else 0.0,
+        max_grasp_residual=float(np.abs(result.grasp_residual).max()) if K else 0.0,
         fallbacks=int(np.sum(result.fallback)),
         solve_time_median=float(np.median(st)) if len(st) else float("nan"),
         solve_time_p95=float(np.percentile(st, 95)) if len(st) else float("nan"),
         solve_time_max=float(np.max(st)) if len(st) else float("nan"),
-        wall_time=float(result.meta.get("wall_time", float("nan"))),
+        wall_time=float(meta.get("wall_time", float("nan"))),
         samples=len(st),
         notes=notes,
     )

@@ -21,9 +21,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
 
-from coopmpc.analysis.metrics import clearances, scenario_of  # noqa: E402
+from coopmpc.analysis.metrics import clearances, goal_at_points  # noqa: E402
 from coopmpc.result import Result  # noqa: E402
-from coopmpc.scenario import Scenario  # noqa: E402
+from coopmpc.system import selection_matrix  # noqa: E402
 
 UNITS = {
     "x": "m",
@@ -88,36 +88,43 @@ def _ellipse_shadow(center: np.ndarray, shape: np.ndarray, dims: tuple[int, int]
     return Ellipse(center[list(dims)], 2 * np.sqrt(w[1]), 2 * np.sqrt(w[0]), angle=angle, **kw)
 
 
-def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None = None) -> list[Path]:
-    """Write every plot of a result into out_dir; returns the paths."""
-    scenario = scenario or scenario_of(result)
-    system = scenario.system
+def _agent_slices(result: Result) -> list[tuple[str, slice]]:
+    """(name, slice of q) of every agent, from the result's layout."""
+    out, start = [], 0
+    for name, joints in result.meta["q_layout"].items():
+        out.append((name, slice(start, start + len(joints))))
+        start += len(joints)
+    return out
+
+
+def plot_result(result: Result, out_dir: str | Path) -> list[Path]:
+    """Write every plot of a result into out_dir; returns the paths (the result file alone suffices)."""
+    meta = result.meta
+    task = meta["task"]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t, X = result.t, result.x
-    m = system.m
-    names = system.state_names
-    x_des = np.asarray(result.meta["x_des"])
-    rot = [c in ("phi", "theta", "psi") for c in system.task]
+    m = len(task)
+    names = meta["state_names"]
+    x_des = goal_at_points(result)
+    rot = [c in ("phi", "theta", "psi") for c in task]
     paths = []
-    title_run = f"{scenario.name}" + ("" if result.complete else " (INCOMPLETE run)")
+    title_run = f"{meta['name']}" + ("" if result.complete else " (INCOMPLETE run)")
 
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    err = _wrap(X[:, :m] - x_des[:m], rot)
+    err = _wrap(X[:, :m] - x_des[:, :m], rot)
     pos = [k for k, r in enumerate(rot) if not r]
     ang = [k for k, r in enumerate(rot) if r]
     _time_series(
         axes[0],
         t,
         err[:, pos],
-        [f"{system.task[k]} error" for k in pos],
+        [f"{task[k]} error" for k in pos],
         "position error [m]",
         f"{title_run}: object pose error x_O - x_O,des",
     )
     if ang:
-        _time_series(
-            axes[1], t, err[:, ang], [f"{system.task[k]} error" for k in ang], "angle error [rad]", ""
-        )
+        _time_series(axes[1], t, err[:, ang], [f"{task[k]} error" for k in ang], "angle error [rad]", "")
     else:
         axes[1].set_visible(False)
     paths.append(_save(fig, out / "object_errors.png"))
@@ -145,12 +152,11 @@ def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None =
         axes[1].set_visible(False)
     paths.append(_save(fig, out / "object_velocities.png"))
 
-    u_names = system.input_names
+    u_names = meta["input_names"]
     ts = result.t_sample
-    for i, agent in enumerate(system.agents):
-        sl = system.q_slices[i]
+    for i, (agent, sl) in enumerate(_agent_slices(result)):
         qn = [n.split(".")[-1] for n in names[2 * m :][sl]]
-        e = X[:, 2 * m :][:, sl] - x_des[2 * m :][sl]
+        e = X[:, 2 * m :][:, sl] - x_des[:, 2 * m :][:, sl]
         base = [k for k, n in enumerate(qn) if n.startswith("base_")]
         arm = [k for k, n in enumerate(qn) if not n.startswith("base_")]
         fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
@@ -160,7 +166,7 @@ def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None =
             e[:, base],
             [f"{qn[k]} error" for k in base],
             "vehicle error [m or rad]",
-            f"{title_run}: {agent.name} vehicle errors q - q_des",
+            f"{title_run}: {agent} vehicle errors q - q_des",
         )
         _time_series(
             axes[1],
@@ -168,17 +174,18 @@ def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None =
             e[:, arm],
             [f"{qn[k]} error" for k in arm],
             "arm joint error [rad]",
-            f"{agent.name} arm errors",
+            f"{agent} arm errors",
         )
-        paths.append(_save(fig, out / f"{agent.name}_errors.png"))
+        paths.append(_save(fig, out / f"{agent}_errors.png"))
 
         fig, ax = plt.subplots(figsize=(8, 4.5))
         cols = slice(i * m, (i + 1) * m)
-        u_max = np.asarray(scenario.agents[i].bounds.u_max)
+        u_max = result.u_upper[:, cols]
+        u_max = u_max[np.isfinite(u_max)]
         for k, name in enumerate(u_names[cols]):
             if len(ts):
                 ax.step(
-                    np.append(ts, ts[-1] + scenario.controller.h),
+                    np.append(ts, ts[-1] + meta["h"]),
                     np.append(result.u[:, cols][:, k], result.u[-1, cols][k]),
                     where="post",
                     label=name.split(".")[-1],
@@ -189,12 +196,12 @@ def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None =
         ax.plot([], [], "r--", lw=1, label="bound")
         ax.set_xlabel("time t [s]")
         ax.set_ylabel("force [N] / moment [N m]")
-        ax.set_title(f"{title_run}: {agent.name} inputs u (end-effector wrench)")
+        ax.set_title(f"{title_run}: {agent} inputs u (end-effector wrench)")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=8, ncol=3)
-        paths.append(_save(fig, out / f"{agent.name}_inputs.png"))
+        paths.append(_save(fig, out / f"{agent}_inputs.png"))
 
-    clear = clearances(result, scenario)
+    clear = clearances(result)
     if clear:
         fig, ax = plt.subplots(figsize=(8, 4.5))
         # the tightest pairs in colour, named with their minimum; the others in grey
@@ -215,24 +222,33 @@ def plot_result(result: Result, out_dir: str | Path, scenario: Scenario | None =
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
         paths.append(_save(fig, out / "clearance.png"))
 
-    paths.append(plot_paths(result, out / "paths_top.png", scenario))
-    if "z" in scenario.task:
-        paths.append(plot_paths(result, out / "paths_side.png", scenario, view="side"))
+    paths.append(plot_paths(result, out / "paths_top.png"))
+    if "z" in task:
+        paths.append(plot_paths(result, out / "paths_side.png", view="side"))
     return paths
 
 
-def plot_paths(
-    result: Result, path: str | Path, scenario: Scenario, snapshots: int = 7, view: str = "top"
-) -> Path:
-    """Top-down (x-y) or side (x-z) view: object and body paths, obstacles, bodies at a few instants."""
-    system = scenario.system
+def plot_paths(result: Result, path: str | Path, snapshots: int = 7, view: str = "top") -> Path:
+    """Top-down (x-y) or side (x-z) view: object and body paths, obstacles, bodies at a few instants.
+
+    Obstacles are drawn where they were at the start; one that moves also where it ended, and its path.
+    """
+    meta = result.meta
+    agents = [n for n, kind in zip(meta["body_names"], meta["body_kinds"], strict=True) if kind == "agent"]
+    n_bodies = len(meta["body_names"])
     dims = VIEWS[view]
     fig, ax = plt.subplots(figsize=(7.5, 7.5) if view == "top" else (9.0, 5.0))
-    for z, _obs in enumerate(scenario.obstacles):
+    for z, _obs in enumerate(meta["obstacle_names"]):
+        track = result.obstacle_center[:, z]
+        if len(track) and np.ptp(track, axis=0).max() > 0:
+            ax.add_patch(
+                _ellipse_shadow(track[-1], result.obstacle_shape[-1, z], dims, color="0.3", alpha=0.25)
+            )
+            ax.plot(track[:, dims[0]], track[:, dims[1]], color="0.3", ls=":", lw=1)
         ax.add_patch(
             _ellipse_shadow(
-                result.obstacle_center[z],
-                result.obstacle_shape[z],
+                result.obstacle_center[0, z],
+                result.obstacle_shape[0, z],
                 dims,
                 color="0.3",
                 alpha=0.5,
@@ -247,8 +263,8 @@ def plot_paths(
     idx = np.unique(np.searchsorted(arc, np.linspace(0, arc[-1], snapshots)).clip(0, K - 1)) if K else []
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for k in idx:
-        for b in range(system.n_bodies):
-            is_obj = b == system.n_agents
+        for b in range(n_bodies):
+            is_obj = b == len(agents)
             ax.add_patch(
                 _ellipse_shadow(
                     result.body_center[k, b],
@@ -269,12 +285,12 @@ def plot_paths(
             textcoords="offset points",
         )
     ax.plot(p_O[:, dims[0]], p_O[:, dims[1]], "k-", lw=2, label="object")
-    for i, agent in enumerate(system.agents):
+    for i, agent in enumerate(agents):
         c = result.body_center[:, i]
-        ax.plot(
-            c[:, dims[0]], c[:, dims[1]], color=colors[i % len(colors)], label=f"{agent.name} (body dashed)"
-        )
-    goal = (np.asarray(scenario.object_pose_des) @ system.S)[:3]
+        ax.plot(c[:, dims[0]], c[:, dims[1]], color=colors[i % len(colors)], label=f"{agent} (body dashed)")
+    m = len(meta["task"])
+    S = selection_matrix(tuple(meta["task"]))
+    goal = (goal_at_points(result)[-1, :m] @ S)[:3] if len(result.t) else np.zeros(3)
     ax.plot(goal[dims[0]], goal[dims[1]], "g*", ms=14, label="goal")
     ax.plot(p_O[0, dims[0]], p_O[0, dims[1]], "ko", label="start")
     ax.set_aspect("equal")
@@ -283,7 +299,7 @@ def plot_paths(
     ax.set_xlabel(f"{labels[dims[0]]} [m]")
     ax.set_ylabel(f"{labels[dims[1]]} [m]")
     what = "top-down view" if view == "top" else "side view"
-    ax.set_title(f"{scenario.name}: {what}, paths of the body centres (bodies at {len(idx)} instants)")
+    ax.set_title(f"{meta['name']}: {what}, paths of the body centres (bodies at {len(idx)} instants)")
     ax.grid(True, alpha=0.3)
     if view == "top":
         ax.legend(loc="best", fontsize=8)

@@ -3,17 +3,27 @@
 A back-end is built once from an :class:`~coopmpc.ocp.OptimalControlProblem` and
 then called at every sample with the measured state and a warm start; it returns
 a :class:`Solution` and never raises on a failed solve (``success`` is False and
-``status`` says why). Register new back-ends in :data:`BACKENDS`.
+``status`` says why). It reads the OCP's current parameters and bounds at every
+solve, so a changed situation needs nothing of it.
+
+Adding a back-end takes one file: a class with the :class:`Backend` protocol (its
+constructor ``(ocp, options, time_limit)``, an ``Options`` model and ``solve``),
+decorated with :func:`register`, and an import at the end of this module. Its
+``Options`` is a pydantic model that rejects unknown keys and wrong types; it is
+checked when a problem is built (so ``coopmpc check`` reports a typo with the
+field's name) and again when the back-end is made.
 """
 
 from __future__ import annotations
 
+import difflib
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from coopmpc.ocp import OptimalControlProblem
 
@@ -31,27 +41,75 @@ class Solution:
     objective: float
 
 
+def compile_by_default() -> bool:
+    """Whether back-ends compile their functions to C unless told: ``COOPMPC_COMPILE=0`` turns it off."""
+    return os.environ.get("COOPMPC_COMPILE", "1").lower() not in ("0", "false", "no", "off")
+
+
+class BackendOptions(BaseModel):
+    """Options every back-end has; subclasses add their own. Unknown keys are errors."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    compile: bool = Field(
+        default_factory=compile_by_default,
+        description="generate and compile the solver's functions to C (cached); default from COOPMPC_COMPILE",
+    )
+
+
 class Backend(Protocol):
-    """What the controller needs of a solver."""
+    """What the controller needs of a solver, and how one is made."""
 
     name: str
+    Options: ClassVar[type[BackendOptions]]
     options: dict[str, Any]
+
+    def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
+        """Build (and compile) once for the OCP; ``options`` are validated by ``Options``."""
+        ...
 
     def solve(self, x0: np.ndarray, w_guess: np.ndarray, lam_guess: np.ndarray | None) -> Solution:
         """Solve the OCP from the measured state x0 with a warm start."""
         ...
 
 
-BACKENDS: dict[str, Callable[..., Backend]] = {}
+BACKENDS: dict[str, type[Backend]] = {}
 
 
-def compile_by_default() -> bool:
-    """Whether back-ends compile their functions to C unless told: ``COOPMPC_COMPILE=0`` turns it off."""
-    return os.environ.get("COOPMPC_COMPILE", "1").lower() not in ("0", "false", "no", "off")
+class SolverOptionsError(ValueError):
+    """Solver options were rejected; the message names the option and the fix."""
+
+
+def validate_options(name: str, options: dict[str, Any]) -> BackendOptions:
+    """The named back-end's options, validated; :class:`SolverOptionsError` names what is wrong."""
+    if name not in BACKENDS:
+        close = difflib.get_close_matches(name, BACKENDS, n=1)
+        hint = f" (did you mean '{close[0]}'?)" if close else ""
+        raise SolverOptionsError(f"unknown solver '{name}'{hint}; available: {sorted(BACKENDS)}")
+    model = BACKENDS[name].Options
+    try:
+        return model.model_validate(options)
+    except ValidationError as e:
+        lines = []
+        for err in e.errors():
+            key = ".".join(str(p) for p in err["loc"])
+            if err["type"] == "extra_forbidden":
+                fields = list(model.model_fields)
+                if "." in key:  # a nested model (hpipm.x): its own fields
+                    head = key.split(".")[0]
+                    sub = model.model_fields.get(head)
+                    annotation = getattr(sub, "annotation", None)
+                    fields = list(getattr(annotation, "model_fields", {}))
+                close = difflib.get_close_matches(key.split(".")[-1], fields, n=1)
+                hint = f"; did you mean '{close[0]}'?" if close else f"; {name} options are {fields}"
+                lines.append(f"{key}: not an option of {name}{hint}")
+            else:
+                lines.append(f"{key}: {err['msg']}")
+        raise SolverOptionsError(f"{name} solver options: " + "; ".join(lines)) from None
 
 
 def register(name: str) -> Callable:
-    """Class decorator adding a back-end to :data:`BACKENDS`."""
+    """Class decorator adding a back-end (a class with the :class:`Backend` protocol) to :data:`BACKENDS`."""
 
     def wrap(cls):
         BACKENDS[name] = cls
@@ -66,9 +124,8 @@ def make_backend(
     options: dict[str, Any] | None = None,
     time_limit: float | None = None,
 ) -> Backend:
-    """Build the named back-end for an OCP."""
-    if name not in BACKENDS:
-        raise ValueError(f"unknown solver '{name}'; available: {sorted(BACKENDS)}")
+    """Build the named back-end for an OCP (its options validated first)."""
+    validate_options(name, options or {})
     return BACKENDS[name](ocp, options or {}, time_limit)
 
 

@@ -12,14 +12,15 @@ compiler CasADi's virtual machine evaluates them, with a warning.
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, ClassVar
 
 import casadi as ca
 import numpy as np
+from pydantic import ConfigDict, model_validator
 
 from coopmpc.codegen import compile_function
 from coopmpc.ocp import OptimalControlProblem
-from coopmpc.solvers import Solution, compile_by_default, register
+from coopmpc.solvers import BackendOptions, Solution, register
 
 IPOPT_DEFAULTS: dict[str, Any] = {
     "ipopt.print_level": 0,
@@ -44,22 +45,76 @@ FATROP_DEFAULTS: dict[str, Any] = {
 }
 
 
+def _probe(plugin: str, options: dict[str, Any]) -> None:
+    """Let the plugin itself check options on a one-variable problem (unknown names, wrong types)."""
+    x = ca.SX.sym("x")
+    try:
+        ca.nlpsol("probe", plugin, {"x": x, "f": x * x}, options)
+    except RuntimeError as e:
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        reason = next(
+            (ln.split(": ", 1)[-1] for ln in lines if "No such" in ln or "Unknown option" in ln), None
+        )
+        if reason is None:
+            reason = "wrong type or value" if any("type mismatch" in ln for ln in lines) else lines[-1]
+        raise ValueError(
+            f"{plugin} rejects the options {sorted(options)}: {reason} (the {plugin} and CasADi "
+            "documentation list the options)"
+        ) from None
+
+
+class NlpsolOptions(BackendOptions):
+    """``compile`` and any options of the plugin (``ipopt.tol``, ``print_time``, ...), checked by it."""
+
+    model_config = ConfigDict(extra="allow")
+    plugin: ClassVar[str] = ""
+    defaults: ClassVar[dict[str, Any]] = {}
+
+    @model_validator(mode="after")
+    def _plugin_accepts(self) -> NlpsolOptions:
+        extra = dict(self.model_extra or {})
+        if extra:
+            _probe(self.plugin, {**self.probe_defaults(), **extra})
+        return self
+
+    @classmethod
+    def probe_defaults(cls) -> dict[str, Any]:
+        """The defaults that a one-variable problem takes too (silent output)."""
+        return {k: v for k, v in cls.defaults.items() if k != "structure_detection"}
+
+
+class IpoptOptions(NlpsolOptions):
+    """ipopt: ``compile`` and any IPOPT option as ``ipopt.<name>`` (or a CasADi nlpsol option)."""
+
+    plugin: ClassVar[str] = "ipopt"
+    defaults: ClassVar[dict[str, Any]] = IPOPT_DEFAULTS
+
+
+class FatropOptions(NlpsolOptions):
+    """fatrop: ``compile`` and any fatrop option in ``fatrop: {...}`` (or a CasADi nlpsol option)."""
+
+    plugin: ClassVar[str] = "fatrop"
+    defaults: ClassVar[dict[str, Any]] = FATROP_DEFAULTS
+
+
 class NlpsolBackend:
-    """An ``nlpsol`` plugin on the OCP; subclasses set ``plugin``, ``defaults`` and the oracles."""
+    """An ``nlpsol`` plugin on the OCP; subclasses set ``plugin``, ``defaults``, ``Options``, oracles."""
 
     name = "nlpsol"
     plugin = ""
     defaults: dict[str, Any] = {}
+    Options: ClassVar[type[NlpsolOptions]] = NlpsolOptions
     oracles: tuple[str, ...] = ("nlp_jac_g", "nlp_grad_f")
 
     def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
         self.ocp = ocp
-        options = dict(options)
-        compile_code = bool(options.pop("compile", compile_by_default()))
+        checked = self.Options.model_validate(options)
+        compile_code = checked.compile
+        options = dict(checked.model_extra or {})
         self.options = {**self.defaults, **self.plugin_options(ocp), **options}
         if time_limit is not None:
             self.options.update(self.time_limit_option(time_limit))
-        nlp, self.lbg, self.ubg, _, _ = ocp.transcribe(ca.MX)
+        nlp, _, _, _, _ = ocp.transcribe(ca.MX)
         solver = ca.nlpsol("ocp", self.plugin, nlp, self.options)
         if compile_code:  # nlpsol's function cache, prepopulated with the compiled oracles
             cache = {name: compile_function(solver.get_function(name)) for name in self.oracles}
@@ -78,7 +133,7 @@ class NlpsolBackend:
     def solve(self, x0: np.ndarray, w_guess: np.ndarray, lam_guess: np.ndarray | None) -> Solution:
         """One solve to convergence from the warm start."""
         ocp = self.ocp
-        args = dict(x0=w_guess, p=ocp.parameters(x0), lbx=ocp.lbw, ubx=ocp.ubw, lbg=self.lbg, ubg=self.ubg)
+        args = dict(x0=w_guess, p=ocp.parameters(x0), lbx=ocp.lbw, ubx=ocp.ubw, lbg=ocp.lbg, ubg=ocp.ubg)
         if lam_guess is not None:
             args["lam_g0"] = lam_guess
         start = time.perf_counter()
@@ -87,7 +142,7 @@ class NlpsolBackend:
         except RuntimeError as e:  # evaluation errors (NaN in the model) come as exceptions
             return Solution(
                 w_guess,
-                np.zeros(len(self.lbg)),
+                np.zeros(len(ocp.lbg)),
                 False,
                 f"error: {e}",
                 0,
@@ -115,6 +170,7 @@ class IpoptBackend(NlpsolBackend):
     name = "ipopt"
     plugin = "ipopt"
     defaults = IPOPT_DEFAULTS
+    Options = IpoptOptions
 
     def time_limit_option(self, seconds: float) -> dict[str, Any]:
         """IPOPT's wall-time limit."""
@@ -128,6 +184,7 @@ class FatropBackend(NlpsolBackend):
     name = "fatrop"
     plugin = "fatrop"
     defaults = FATROP_DEFAULTS
+    Options = FatropOptions
     oracles = ("nlp_jac_g", "nlp_grad_f", "nlp_hess_l")
 
     def plugin_options(self, ocp: OptimalControlProblem) -> dict[str, Any]:

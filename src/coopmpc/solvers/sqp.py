@@ -36,36 +36,61 @@ import os
 import sys
 import time
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, ClassVar, Literal
 
 import casadi as ca
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from coopmpc.codegen import compile_function
 from coopmpc.ocp import OptimalControlProblem
-from coopmpc.solvers import Solution, compile_by_default, register
+from coopmpc.solvers import BackendOptions, Solution, register
 
-DEFAULTS: dict[str, Any] = {
-    "max_iter": 200,
-    "tol_step": 1e-6,
-    "tol_violation": 1e-6,
-    "tol_kkt": 1e-6,  # stationarity and complementarity, relative to the cost gradient
-    "violation_tol": 1.0,  # rti: largest acceptable constraint violation of an iterate
-    "first_interval_margin": 0.5,  # rti: share of the backoff the first input must keep
-    "max_corrections": 3,  # rti: extra SQP steps per sample to keep it
-    "regularization": 1e-6,  # added to the QP Hessian
-    "regularization_max": 1e4,  # sqp: Levenberg-Marquardt bound
+
+class HpipmOptions(BaseModel):
+    """Options of HPIPM's interior-point method (its ``d_ocp_qp_ipm_arg``), as CasADi passes them."""
+
+    model_config = ConfigDict(extra="forbid")
+
     # HPIPM boxes every state (infinite bounds become 1e8), which makes tighter residuals
     # unreachable within its iteration limit on these problems
-    "hpipm": {
-        "iter_max": 300,
-        "mode": "robust",
-        "res_g_max": 1e-6,
-        "res_b_max": 1e-6,
-        "res_d_max": 1e-6,
-        "res_m_max": 1e-6,
-    },
-}
+    iter_max: int = Field(300, gt=0)
+    mode: Literal["speed_abs", "speed", "balance", "robust"] = "robust"
+    res_g_max: float = Field(1e-6, gt=0)
+    res_b_max: float = Field(1e-6, gt=0)
+    res_d_max: float = Field(1e-6, gt=0)
+    res_m_max: float = Field(1e-6, gt=0)
+    mu0: float | None = Field(None, gt=0)
+    alpha_min: float | None = Field(None, gt=0)
+    reg_prim: float | None = Field(None, ge=0)
+    warm_start: int | None = Field(None, ge=0, le=2)
+    pred_corr: int | None = Field(None, ge=0, le=1)
+    ric_alg: int | None = Field(None, ge=0, le=1)
+
+    def casadi(self) -> dict[str, Any]:
+        """The options CasADi's ``hpipm`` dict takes (unset ones left to HPIPM's mode)."""
+        return {k: v for k, v in self.model_dump().items() if v is not None}
+
+
+class SqpOptions(BackendOptions):
+    """Options of ``sqp`` and ``rti`` (see the module docstring)."""
+
+    max_iter: int = Field(200, gt=0)
+    tol_step: float = Field(1e-6, gt=0)
+    tol_violation: float = Field(1e-6, gt=0)
+    tol_kkt: float = Field(
+        1e-6, gt=0, description="stationarity and complementarity, relative to the cost gradient"
+    )
+    violation_tol: float = Field(
+        1.0, gt=0, description="rti: largest acceptable constraint violation of an iterate"
+    )
+    first_interval_margin: float = Field(
+        0.5, ge=0, description="rti: share of the backoff the first input keeps"
+    )
+    max_corrections: int = Field(3, ge=0, description="rti: extra SQP steps per sample to keep it")
+    regularization: float = Field(1e-6, ge=0, description="added to the QP Hessian")
+    regularization_max: float = Field(1e4, gt=0, description="sqp: Levenberg-Marquardt bound")
+    hpipm: HpipmOptions = HpipmOptions()
 
 
 @contextlib.contextmanager
@@ -97,29 +122,26 @@ class GaussNewtonQP:
 
     def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any]) -> None:
         self.ocp = ocp
-        nlp, self.lbg, self.ubg, _, ng_stage = ocp.transcribe(ca.MX)
+        self.margin = options["first_interval_margin"]
+        self.regularization = options["regularization"]
+        nlp, _, _, _, ng_stage = ocp.transcribe(ca.MX)
         w, p = nlp["x"], nlp["p"]
         lin = ca.Function(
             "coopmpc_lin", [w, p], [nlp["g"], ca.jacobian(nlp["g"], w), ca.gradient(nlp["f"], w)]
         )
         # the residuals, and the path constraints of the first interval run from the measured
         # state x(t_i) = p[:nx] with u_0 (what the plant meets next; rti checks them)
-        first, self.first_lower, self.first_upper = ocp.interval_constraints(
-            options["first_interval_margin"] * ocp.scenario.controller.backoff
-        )
+        first = ocp.interval_constraints()
         nx = ocp.system.nx
         res = ca.Function(
-            "coopmpc_res", [w, p], [nlp["g"], nlp["f"], first(p[:nx], w[ocp.layout.u_index(0)])]
+            "coopmpc_res", [w, p], [nlp["g"], nlp["f"], first(p[:nx], w[ocp.layout.u_index(0)], p)]
         )
         if options["compile"]:
             lin, res = compile_function(lin), compile_function(res)
         self.lin, self.res = lin, res
-        H = ca.Function("H", [ocp.nlp["x"], ocp.nlp["p"]], [ca.hessian(ocp.nlp["f"], ocp.nlp["x"])[0]])
-        # P is only semidefinite (zero on the redundant q block of x_N): regularise the QP (the
-        # sum keeps H's stage-wise sparsity, which HPIPM needs)
-        self.H_cost = H(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des))
         self.eye = ca.DM.eye(ocp.layout.nw)
-        self.H = self.hessian(options["regularization"])
+        self._version = -1
+        self.refresh()
         _, A, _ = lin(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des))
         N, nx, nu = ocp.N, ocp.system.nx, ocp.system.nu
         qp_opts = {
@@ -127,7 +149,7 @@ class GaussNewtonQP:
             "nx": [nx] * (N + 1),
             "nu": [nu] * N + [0],
             "ng": ng_stage,
-            "hpipm": dict(options["hpipm"]),
+            "hpipm": options["hpipm"],
             "error_on_fail": False,
         }
         with _silenced_stdout():  # set-up and first call (memory allocation) print the structure
@@ -138,6 +160,20 @@ class GaussNewtonQP:
         self.x0_rows = slice(nx, 2 * nx)  # g = [gap_0, x_0 - x(t_i), ...]
         self.not_x0 = np.ones(ocp.layout.nw, bool)  # the entries of w other than x_0
         self.not_x0[ocp.layout.x_index(0)] = False
+
+    def refresh(self) -> None:
+        """Take the OCP's current situation: the cost Hessian (weights, terminal weight) and the
+        bounds. Cheap when nothing changed (the OCP's ``version`` is the same)."""
+        ocp = self.ocp
+        if ocp.version == self._version:
+            return
+        # the Hessian of the quadratic cost; P is only semidefinite (zero on the redundant q
+        # block of x_N): regularised in :meth:`hessian` (the sum keeps the stage-wise sparsity)
+        self.H_cost = ocp.cost_hessian(ocp.parameters(ocp.x_des))
+        self.H = self.hessian(self.regularization)
+        self.lbg, self.ubg = ocp.lbg, ocp.ubg
+        self.first_lower, self.first_upper = ocp.interval_bounds(self.margin * ocp.situation.limits.backoff)
+        self._version = ocp.version
 
     def hessian(self, regularization: float) -> ca.DM:
         """The QP Hessian: the cost's (Gauss-Newton) plus ``regularization`` times the identity."""
@@ -205,10 +241,11 @@ class _SqpBase:
     """Shared set-up of the two SQP back-ends."""
 
     name = "sqp"
+    Options: ClassVar[type[SqpOptions]] = SqpOptions
 
     def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
-        merged = {**DEFAULTS, "compile": compile_by_default(), **options}
-        merged["hpipm"] = {**DEFAULTS["hpipm"], **options.get("hpipm", {})}
+        checked = SqpOptions.model_validate(options)
+        merged = {**checked.model_dump(), "hpipm": checked.hpipm.casadi()}
         self.options = merged
         self.ocp = ocp
         self.time_limit = time_limit
@@ -228,6 +265,7 @@ class _SqpBase:
         ``regularization``), a trust region in effect.
         """
         gn, ocp, opt = self.gn, self.ocp, self.options
+        gn.refresh()
         p = ocp.parameters(x0)
         mu = 10.0
         lam_g, lam_x = np.zeros(len(gn.lbg)), np.zeros(len(w))
@@ -311,6 +349,7 @@ class RtiBackend(_SqpBase):
             self.initialised = sol.success
             return sol
         gn, ocp, opt = self.gn, self.ocp, self.options
+        gn.refresh()
         w = np.array(w_guess, float)
         p = ocp.parameters(x0)
         # preparation: linearise at the shifted guess (independent of the new measurement but

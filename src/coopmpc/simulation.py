@@ -1,0 +1,333 @@
+"""Closed-loop simulation: the NMPC controller against an independent plant integration.
+
+The plant integrates the coupled dynamics f(x, u; theta) with SciPy's adaptive DOP853
+at tight tolerances (independent of the controller's fixed-step RK4) and records
+``record_per_sample`` points per sampling period, so that constraints are audited
+between samples too. Obstacles with a velocity move in the world, and the controller
+is told where they are at every sample. The result is self-contained: besides the
+trajectory it holds, at every recorded point, the values and bounds of every state
+constraint, det(J_i J_i^T), the joint speeds and the grasp residual, so the analysis
+never rebuilds the model. An interrupted (Ctrl-C) or failing run still writes a valid
+result of the steps done, marked incomplete.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from coopmpc import __version__
+from coopmpc.constraints import collision_pairs, input_constraints, obstacle_env, pair_name
+from coopmpc.controller import Controller, StepInfo
+from coopmpc.ocp import OptimalControlProblem
+from coopmpc.result import Result
+from coopmpc.solvers import make_backend
+from coopmpc.system import System
+
+if TYPE_CHECKING:
+    from coopmpc.build import Problem
+
+
+class Plant:
+    """The true system: ``step(x, u, t0, h)`` integrates over one sampling period.
+
+    ``theta``: the object's true inertial parameters (default: the model's nominal ones).
+    """
+
+    def __init__(
+        self,
+        system: System,
+        rtol: float = 1e-10,
+        atol: float = 1e-10,
+        record: int = 10,
+        max_evaluations: int = 200_000,
+        theta: np.ndarray | None = None,
+    ) -> None:
+        self.f = system.f_param
+        self.theta = system.theta_nominal if theta is None else np.asarray(theta, float)
+        self.rtol, self.atol, self.record = rtol, atol, record
+        self.max_evaluations = max_evaluations
+
+    def step(self, x: np.ndarray, u: np.ndarray, t0: float, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """(t, x) at ``record`` points in (t0, t0 + h], the last at t0 + h."""
+        f, theta = self.f, self.theta
+        calls = [0]
+
+        def rhs(_t: float, y: np.ndarray) -> np.ndarray:
+            calls[0] += 1
+            if calls[0] > self.max_evaluations:
+                raise RuntimeError(
+                    f"plant integration from t = {t0:.3f} s needed more than {self.max_evaluations} steps "
+                    "(is the system at a singular configuration?)"
+                )
+            return np.asarray(f(y, u, theta)).ravel()
+
+        sol = solve_ivp(
+            rhs,
+            (t0, t0 + h),
+            x,
+            method="DOP853",
+            rtol=self.rtol,
+            atol=self.atol,
+            t_eval=t0 + h * np.arange(1, self.record + 1) / self.record,
+        )
+        if not sol.success or not np.all(np.isfinite(sol.y)):
+            raise RuntimeError(f"plant integration failed at t = {t0:.3f} s: {sol.message}")
+        return sol.t, sol.y.T
+
+
+@dataclass
+class Progress:
+    """What a progress callback receives after every sample.
+
+    ``controller`` is the running controller: a callback may change the situation
+    through it (``set_goal``, ``set_obstacles``, ``set_parameters``) for the next sample.
+    """
+
+    step: int
+    steps: int
+    t: float
+    info: StepInfo
+    error_norm: float
+    controller: Controller | None = None
+
+
+class World:
+    """The obstacles as they are: each moves from its initial centre at its constant velocity."""
+
+    def __init__(self, center: np.ndarray, velocity: np.ndarray, shape: np.ndarray) -> None:
+        self.center0, self.velocity, self.shape = center, velocity, shape
+        self.moving = bool(np.any(velocity != 0))
+
+    def centers(self, t: float) -> np.ndarray:
+        """Obstacle centres (Z, 3) at time t."""
+        return self.center0 + t * self.velocity
+
+
+class _Recorder:
+    """Collects the run; turns it into a :class:`Result` at any moment."""
+
+    def __init__(
+        self, problem: Problem, ocp: OptimalControlProblem, world: World, meta: dict[str, Any]
+    ) -> None:
+        self.problem, self.ocp, self.world, self.meta = problem, ocp, world, meta
+        self.t: list[float] = []
+        self.x: list[np.ndarray] = []
+        self.samples: list[tuple[float, StepInfo]] = []
+        self.goal: list[np.ndarray] = []
+        self.u_bounds: list[tuple[np.ndarray, np.ndarray]] = []
+        self.state_bounds: list[tuple[np.ndarray, np.ndarray]] = []  # per sample (the limits in force)
+        self.torque: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (tau, lower, upper)
+
+    def sample(self, t: float, x: np.ndarray, info: StepInfo) -> None:
+        """Record the decision taken at t (with the situation in force then)."""
+        ocp = self.ocp
+        self.samples.append((t, info))
+        self.goal.append(ocp.x_des.copy())
+        u0 = ocp.layout.u_index(0)
+        self.u_bounds.append((ocp.lbw[u0].copy(), ocp.ubw[u0].copy()))
+        cs = ocp.state_set.with_limits(ocp.system, ocp.situation.limits)
+        self.state_bounds.append((cs.lower, cs.upper))
+        if ocp.torque_set is not None:
+            _, _, torque = input_constraints(ocp.system, ocp.situation.limits, ocp.config.input_set)
+            tau = np.array(ocp.torque_set.function(x, info.u)).ravel()
+            self.torque.append((tau, torque.lower, torque.upper))
+
+    def result(self, complete: bool, status: str, wall: float) -> Result:
+        sys_, ocp, world = self.problem.system, self.ocp, self.world
+        record = self.meta["record_per_sample"]
+        # only the samples whose period the plant completed: 1 + S * record points, always
+        S = min(len(self.samples), (len(self.x) - 1) // record)
+        X = np.array(self.x[: 1 + S * record]).reshape(-1, sys_.nx)
+        t = np.array(self.t[: len(X)], float)
+        K = len(X)
+        m, n_b, Z = sys_.m, sys_.n_bodies, len(ocp.obstacle_names)
+        cs = ocp.state_set
+        obs_c = np.array([world.centers(tk) for tk in t]).reshape(K, Z, 3)
+        obs_P = np.broadcast_to(world.shape, (K, Z, 3, 3)).copy()
+        # the sample whose decision was in force at each recorded point
+        owner = np.clip((np.arange(K) - 1) // record, 0, max(S - 1, 0))
+        if K:  # mapped outputs are concatenated horizontally, one block per point
+            ee = (
+                np.array(sys_.ee_pose.map(K)(X[:, 2 * m :].T)).reshape(sys_.n_agents, K, 6).transpose(1, 0, 2)
+            )
+            centers, shapes, _ = sys_.bodies.map(K)(X.T)
+            centers = np.array(centers).reshape(n_b, K, 3).transpose(1, 0, 2)
+            shapes = np.array(shapes).reshape(n_b, 3, K, 3).transpose(2, 0, 1, 3)
+            env = np.array([obstacle_env(c, P) for c, P in zip(obs_c, obs_P, strict=True)]).reshape(K, -1)
+            g = np.array(cs.function.map(K)(X.T, env.T)).T
+            det = np.array(sys_.manipulability.map(K)(X[:, 2 * m :].T)).T
+            qdot = np.array(sys_.qdot.map(K)(X.T)).T
+            residual = np.array(sys_.grasp_residual.map(K)(X.T)).T
+        else:
+            ee, centers, shapes = (
+                np.zeros((0, sys_.n_agents, 6)),
+                np.zeros((0, n_b, 3)),
+                np.zeros((0, n_b, 3, 3)),
+            )
+            g, det = np.zeros((0, len(cs.names))), np.zeros((0, sys_.n_agents))
+            qdot, residual = np.zeros((0, sys_.nq)), np.zeros((0, 7 * sys_.n_agents))
+        if S:
+            lower = np.array([b[0] for b in self.state_bounds[:S]])[owner]
+            upper = np.array([b[1] for b in self.state_bounds[:S]])[owner]
+        else:
+            lower, upper = np.tile(cs.lower, (K, 1)), np.tile(cs.upper, (K, 1))
+        infos = [s[1] for s in self.samples[:S]]
+        n_tau = 0 if ocp.torque_set is None else len(ocp.torque_set.names)
+        arrays = {
+            "t": t,
+            "x": X,
+            "object_pose": X[:, :m] @ sys_.S,
+            "object_velocity": X[:, m : 2 * m] @ sys_.S,
+            "q": X[:, 2 * m :],
+            "ee_pose": ee,
+            "t_sample": np.array([s[0] for s in self.samples[:S]], float),
+            "u": np.array([i.u for i in infos], float).reshape(-1, sys_.nu),
+            "solve_time": np.array([i.solve_time for i in infos], float),
+            "solver_status": np.array([i.status for i in infos], dtype=str),
+            "fallback": np.array([i.fallback for i in infos], bool),
+            "iterations": np.array([i.iterations for i in infos], int),
+            "x_des": np.array(self.goal[:S], float).reshape(-1, sys_.nx),
+            "u_lower": np.array([b[0] for b in self.u_bounds[:S]], float).reshape(-1, sys_.nu),
+            "u_upper": np.array([b[1] for b in self.u_bounds[:S]], float).reshape(-1, sys_.nu),
+            **{
+                key: np.array([v[j] for v in self.torque[:S]], float).reshape(S if n_tau else 0, n_tau)
+                if n_tau
+                else np.zeros((S, 0))
+                for j, key in enumerate(("torque", "torque_lower", "torque_upper"))
+            },
+            "body_center": centers,
+            "body_shape": shapes,
+            "obstacle_center": obs_c,
+            "obstacle_shape": obs_P,
+            "constraint": g,
+            "constraint_lower": lower,
+            "constraint_upper": upper,
+            "det_JJt": det,
+            "qdot": qdot,
+            "grasp_residual": residual,
+        }
+        meta = {
+            **self.meta,
+            "complete": complete,
+            "status": status,
+            "wall_time": wall,
+            "samples_done": S,
+        }
+        return Result(arrays, meta)
+
+
+def _solver_options_json(options: dict[str, Any]) -> dict[str, Any]:
+    return {
+        k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in options.items()
+    }
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def run_closed_loop(
+    problem: Problem,
+    solver: str | None = None,
+    duration: float | None = None,
+    out_dir: str | Path | None = None,
+    progress: Callable[[Progress], None] | None = None,
+    solver_options: dict[str, Any] | None = None,
+    checkpoint_every: int = 100,
+) -> Result:
+    """Run the closed loop of a built problem; write ``out_dir/result.npz`` if out_dir is given.
+
+    Never raises for a failed solve (the controller falls back) or an interruption
+    (Ctrl-C): the result then holds the steps done and ``meta['complete']`` is False.
+    """
+    wall0 = time.perf_counter()
+    system, h = problem.system, problem.config.h
+    solver = solver or problem.solver
+    duration = problem.duration if duration is None else duration
+    if duration <= 0:
+        raise ValueError(f"duration must be positive, got {duration}")
+    ocp = problem.ocp()
+    backend = make_backend(
+        solver, ocp, {**problem.solver_options, **(solver_options or {})}, problem.time_limit
+    )
+    controller = Controller(ocp, backend)
+    plant = Plant(system, theta=problem.situation.theta)
+    s = problem.situation
+    world = World(s.obstacle_center.copy(), s.obstacle_velocity.copy(), s.obstacle_shape.copy())
+    steps = int(round(duration / h))
+    body_names = system.body_names()
+    meta = {
+        "coopmpc_version": __version__,
+        "name": problem.name,
+        "scenario": problem.data,
+        "solver": solver,
+        "solver_options": _solver_options_json(backend.options),
+        "h": h,
+        "horizon": h * problem.config.intervals,
+        "duration": duration,
+        "record_per_sample": plant.record,
+        "state_names": system.state_names,
+        "input_names": system.input_names,
+        "task": list(system.task),
+        "q_layout": {a.name: a.chain.joint_names for a in system.agents},
+        "body_names": body_names,
+        "body_kinds": ["agent"] * system.n_agents + ["object"],
+        "obstacle_names": list(ocp.obstacle_names),
+        "collision_pairs": [
+            [pair_name(body_names, ocp.obstacle_names, pair), pair[1], pair[2], pair[3]]
+            for pair in collision_pairs(system.n_agents, len(ocp.obstacle_names))
+        ],
+        "constraint_names": ocp.state_set.names,
+        "constraint_kinds": ocp.state_set.kinds,
+        "torque_names": [] if ocp.torque_set is None else ocp.torque_set.names,
+        "u_des": ocp.u_hold.tolist(),
+        "x_des": ocp.x_des.tolist(),
+        "P": ocp.P.tolist(),
+        "build_time": time.perf_counter() - wall0,
+    }
+    rec = _Recorder(problem, ocp, world, meta)
+    x = problem.x0.copy()
+    rec.t.append(0.0)
+    rec.x.append(x)
+    out_path = Path(out_dir) / "result.npz" if out_dir is not None else None
+    status, complete = "running", False
+    previous_handler = None
+    if threading.current_thread() is threading.main_thread():
+        previous_handler = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        for k in range(steps):
+            t = k * h
+            if world.moving:  # what the robots perceive of the obstacles now
+                controller.set_obstacles(centers=world.centers(t))
+            info = controller.step(x)
+            rec.sample(t, x, info)
+            ts, xs = plant.step(x, info.u, t, h)
+            rec.t.extend(ts)
+            rec.x.extend(xs)
+            x = xs[-1]
+            if progress is not None:
+                err = float(np.linalg.norm(x[: system.m] - ocp.x_des[: system.m]))
+                progress(Progress(k + 1, steps, t + h, info, err, controller))
+            if out_path is not None and checkpoint_every and (k + 1) % checkpoint_every == 0:
+                rec.result(False, "running", time.perf_counter() - wall0).save(out_path)
+        status, complete = "complete", True
+    except KeyboardInterrupt:
+        status = "interrupted"
+    except Exception as e:  # noqa: BLE001 - any failure must still leave a result
+        status = f"failed: {type(e).__name__}: {e}"
+    finally:
+        if previous_handler is not None:
+            signal.signal(signal.SIGTERM, previous_handler)
+    result = rec.result(complete, status, time.perf_counter() - wall0)
+    if out_path is not None:
+        result.save(out_path)
+    return result
