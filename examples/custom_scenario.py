@@ -23,7 +23,7 @@ def main() -> None:
     scenario = coopmpc.load_scenario("paper-1").with_changes(
         {
             "name": "custom",
-            "description": "paper-1's team carries the bar to [6, 8] past an obstacle of radius 1.5 at [2, 3, 1]",
+            "description": "paper-1's team carries the bar to [6, 8] past a pillar (radius 1.5) at [2, 3]",
             "object_pose_des": [6.0, 8.0, 0.907106781187, 1.570796326795],
             "agents.0.q_des": "auto",  # joints that hold the object at the goal, by inverse kinematics
             "agents.1.q_des": "auto",

@@ -82,9 +82,7 @@ def main() -> None:
     print(f"ticks {ticks}, missed deadlines {missed}, fallbacks {fallbacks}")
     print(f"median preparation {1e3 * np.median(prep):.2f} ms, feedback {1e3 * np.median(feedback):.2f} ms")
     print(f"longest tick {1e3 * max(tick_times):.1f} ms (deadline {1e3 * h:.0f} ms)")
-    print(
-        f"largest object pose error to the current goal after {args.duration:.0f} s: {error.max():.2e} (m or rad)"
-    )
+    print(f"largest pose error to the current goal after {args.duration:.0f} s: {error.max():.2e} (m or rad)")
 
 
 if __name__ == "__main__":

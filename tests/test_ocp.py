@@ -6,7 +6,6 @@ import casadi as ca
 import numpy as np
 import pytest
 import scipy.linalg
-
 from helpers import case
 
 from coopmpc.constraints import COLLISION_KINDS

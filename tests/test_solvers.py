@@ -6,7 +6,6 @@ import warnings
 
 import numpy as np
 import pytest
-
 from helpers import case
 
 from coopmpc import codegen
