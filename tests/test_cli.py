@@ -48,3 +48,27 @@ def test_run_takes_solver_options_and_rejects_a_malformed_one(tmp_path, capsys):
     assert meta["solver_options"]["compile"] is False and meta["solver_options"]["max_corrections"] == 0
     assert main([*args, "--option", "compile"]) == 2
     assert "expected KEY=VALUE" in capsys.readouterr().err
+
+
+def test_show_prints_a_builtin_that_loads_as_a_file(tmp_path, capsys):
+    assert main(["show", "paper-2"]) == 0
+    path = tmp_path / "mine.yaml"
+    path.write_text(capsys.readouterr().out)
+    assert main(["check", str(path)]) == 0
+
+
+def test_list_marks_the_scenarios_that_need_the_robot_models(monkeypatch, capsys):
+    from coopmpc import robots
+
+    monkeypatch.setattr(robots, "robot_model_dirs", lambda: [])
+    assert main(["list"]) == 0
+    lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()}
+    assert "coopmpc[robots]" in lines["tiago-3-table"] and "coopmpc[robots]" in lines["aerial-2-bar"]
+    assert "coopmpc[robots]" not in lines["paper-1"]
+
+
+def test_run_rejects_a_misspelt_option_before_running(tmp_path, capsys):
+    args = ["run", "paper-2", "--solver", "rti", "--duration", "0.2", "--out", str(tmp_path), "--quiet"]
+    assert main([*args, "--option", "max_correction=1"]) == 2
+    assert "did you mean 'max_corrections'" in capsys.readouterr().err
+    assert not (tmp_path / "result.npz").exists()

@@ -190,3 +190,69 @@ def test_bounding_ellipsoid_moves_with_the_object(rng):
     np.testing.assert_allclose(c.ravel(), p + R @ np.array(obj.body.center), atol=1e-14)
     d = world - c
     np.testing.assert_allclose(np.einsum("ik,ij,jk->k", d, P, d), 1.0, atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- centre of mass off the frame
+
+
+@pytest.fixture(scope="module")
+def offset_model():
+    """The same functions for an object whose centre of mass is off its frame origin."""
+    rng = np.random.default_rng(11)
+    base = make_object(rng)
+    obj = RigidObject(base.mass, base.inertia, base.body, base.gravity, tuple(rng.uniform(-0.3, 0.3, 3)))
+    p, eta, v, lam = ca.SX.sym("p", 3), ca.SX.sym("eta", 3), ca.SX.sym("v", 6), ca.SX.sym("lam", 6)
+    M, C, g = object_dynamics(obj, eta, v[3:])
+    x_dot = ca.solve(object_representation_jacobian(eta), v)
+    pose, state = ca.vertcat(p, eta), ca.vertcat(p, eta, v)
+    v_dot = ca.solve(M, lam - C @ v - g)
+    E = object_energy(obj, p, eta, v)
+    fn = ca.Function(
+        "offset",
+        [p, eta, v, lam],
+        [M, C, g, time_derivative(M, pose, x_dot), ca.jtimes(E, state, ca.vertcat(x_dot, v_dot)), v_dot],
+    )
+    return obj, fn
+
+
+def test_offset_load_keeps_the_model_properties(offset_model, rng):
+    """M_O SPD, M_O_dot - 2 C_O skew and dE/dt = v^T lambda with the centre of mass off the frame."""
+    obj, fn = offset_model
+    for _ in range(10):
+        p, eta, v, lam = random_args(rng)
+        M, C, _, M_dot, dE, _ = (np.array(x) for x in fn(p, eta, v, lam))
+        assert_spd(M, "M_O")
+        assert_skew(M_dot - 2 * C, 1e-12, "M_O_dot - 2 C_O")
+        assert dE.item() == pytest.approx(v @ lam, abs=1e-10)
+
+
+def test_offset_load_obeys_newton_and_euler_about_its_centre_of_mass(offset_model, rng):
+    """v_dot of the model against Newton-Euler written at the centre of mass c = p + R com:
+    m a_c = f + m gravity, I_c omega_dot + omega x I_c omega = tau - r x f (tau about the frame origin)."""
+    obj, fn = offset_model
+    m, gravity = obj.mass, np.array(obj.gravity)
+    for _ in range(10):
+        p, eta, v, lam = random_args(rng)
+        v_dot = np.array(fn(p, eta, v, lam)[5]).ravel()
+        R = np.array(ca.DM(euler_to_rotation(eta)))
+        r = R @ np.array(obj.com)
+        I_c = R @ np.array(obj.inertia) @ R.T
+        w, f, tau = v[3:], lam[:3], lam[3:]
+        w_dot = np.linalg.solve(I_c, tau - np.cross(r, f) - np.cross(w, I_c @ w))
+        a_c = f / m + gravity
+        p_ddot = a_c - np.cross(w_dot, r) - np.cross(w, np.cross(w, r))
+        np.testing.assert_allclose(v_dot[3:], w_dot, atol=1e-10)
+        np.testing.assert_allclose(v_dot[:3], p_ddot, atol=1e-10)
+
+
+def test_parameters_round_trip_through_the_symbols():
+    """The model with theta as symbols, evaluated at an object's parameters, is that object's."""
+    obj = make_object(np.random.default_rng(3))
+    obj = RigidObject(obj.mass, obj.inertia, obj.body, obj.gravity, (0.1, -0.2, 0.05))
+    theta = obj.parameters()
+    eta, omega = ca.SX.sym("eta", 3), ca.SX.sym("omega", 3)
+    f = ca.Function("M", [eta, omega], [object_dynamics(obj, eta, omega)[0]])
+    theta_sym = ca.SX.sym("theta", 10)
+    g = ca.Function("Ms", [theta_sym, eta, omega], [object_dynamics(obj.symbolic(theta_sym), eta, omega)[0]])
+    e, w = np.array([0.3, -0.4, 1.1]), np.array([0.2, 0.1, -0.3])
+    np.testing.assert_allclose(np.array(g(theta, e, w)), np.array(f(e, w)), atol=1e-14)

@@ -333,3 +333,73 @@ def test_grasp_turned_by_half_a_turn_is_rejected(paper1_data):
     expected = r"agents\[0\] \(agent1\)\.q0: the initial state is not consistent"
     with pytest.raises(ScenarioError, match=expected):
         build(parse_scenario(data))
+
+
+# ----------------------------------------------------------------------------- varying a scenario
+
+
+def test_with_changes_revalidates_and_leaves_the_original():
+    base = load_scenario("paper-1")
+    changed = base.with_changes(
+        {"obstacles.0.center": [5, 4, 1], "object.mass": 0.5, "controller.horizon": 0.5}
+    )
+    assert list(changed.obstacles[0].center) == [5, 4, 1] and changed.object.mass == 0.5
+    assert changed.controller.intervals == 5
+    assert list(base.obstacles[0].center) == [5, 5, 1] and base.object.mass == 0.4
+    with pytest.raises(ScenarioError, match="object.mass"):
+        base.with_changes({"object.mass": -1.0})
+    with pytest.raises(ScenarioError, match=r"obstacles\.3 is not an index"):
+        base.with_changes({"obstacles.3.center": [0, 0, 0]})
+    with pytest.raises(ScenarioError, match="objet is not a field"):
+        base.with_changes({"objet.mass": 1.0})
+
+
+def test_auto_joints_are_the_printed_ones():
+    """q0: auto and q_des: auto (inverse kinematics from the grasps) find the paper's joints."""
+    data = packaged_yaml("paper-1")
+    printed = Case(parse_scenario(data))
+    for agent in data["agents"]:
+        agent["q0"] = agent["q_des"] = "auto"
+    auto = Case(parse_scenario(data))
+    np.testing.assert_allclose(auto.x0, printed.x0, atol=1e-9)
+    np.testing.assert_allclose(auto.x_des, printed.x_des, atol=1e-9)
+    recorded = auto.problem.data["agents"][0]
+    np.testing.assert_allclose(recorded["q0"], printed.x0[8:12], atol=1e-9)  # resolved in the record
+
+
+def test_auto_joints_that_violate_a_bound_are_rejected_by_name(data):
+    """A seed on the other elbow branch: the solution found breaks agent 1's bounds, and says so."""
+    data["agents"][0]["q0"] = "auto"
+    data["agents"][0]["q_seed"] = [0.0, 0.0, -0.8, -0.8]
+    message = rejection(data)
+    assert "initial state: agent1.a1 joint bound" in message
+
+
+def test_duplicate_names_are_rejected(data):
+    data["agents"][1]["name"] = "agent1"
+    assert "names ['agent1'] are used more than once" in rejection(data)
+
+
+def test_a_typo_in_a_solver_option_is_rejected_when_building(data):
+    data["controller"]["solver"] = "sqp"
+    data["controller"]["solver_options"] = {"max_iters": 10}
+    message = rejection(data)
+    assert "controller.solver_options" in message and "did you mean 'max_iter'" in message
+    data["controller"]["solver_options"] = {"hpipm": {"mode": "fastest"}}
+    assert "hpipm.mode" in rejection(data)
+    data["controller"]["solver"] = "ipopt"
+    data["controller"]["solver_options"] = {"ipopt.tolerance": 1e-6}
+    assert "No such IPOPT option: tolerance" in rejection(data)
+    data["controller"]["solver_options"] = {"ipopt.tol": "tight"}
+    assert "wrong type" in rejection(data)
+    data["controller"]["solver"] = "ipopt2"
+    data["controller"]["solver_options"] = {}
+    assert "did you mean 'ipopt'" in rejection(data)
+
+
+def test_relative_urdf_paths_are_stored_absolute(tmp_path):
+    """A scenario recorded in a result loads from any working directory."""
+    data = packaged_yaml("paper-1")
+    data["agents"][0]["arm"] = {"urdf": "robots/arm.urdf", "root": "a", "tip": "b"}
+    scenario = parse_scenario(data, base_dir=tmp_path)
+    assert scenario.agents[0].arm.urdf == str(tmp_path / "robots" / "arm.urdf")

@@ -408,3 +408,26 @@ def test_free_motion_keeps_the_grasp_rigid(scenario):
             np.testing.assert_allclose(R, R0, atol=1e-6)
         moved = max(moved, float(np.abs(x[2 * m :] - x0[2 * m :]).max()))
     assert moved > 0.1  # the joints really moved: the test is not trivially at rest
+
+
+def test_an_offset_load_keeps_the_energy_balance(scenario, rng):
+    """f_param with another mass and the centre of mass off the object frame: dE/dt = (G v_O)^T u."""
+    sy = scenario.system
+    x, u, theta = sy.x_sym, sy.u_sym, sy.theta_sym
+    m = sy.m
+    _, _, _, G, _ = sy.coupled_param(x, theta)
+    fn = ca.Function(
+        "balance",
+        [x, u, theta],
+        [ca.jtimes(sy.energy_param(x, theta), x, sy.f_param(x, u, theta)), (G @ x[m : 2 * m]).T @ u],
+    )
+    load = sy.theta_nominal.copy()
+    load[0] *= 1.3
+    load[1:4] = [0.0, 0.05, -0.03]
+    for x0 in states(scenario, rng, 3):
+        us = rng.uniform(-10, 10, sy.nu)
+        dE, power = (float(np.array(v).item()) for v in fn(x0, us, load))
+        assert dE == pytest.approx(power, rel=1e-8, abs=1e-8)
+    np.testing.assert_allclose(
+        np.array(sy.f_param(x0, us, sy.theta_nominal)), np.array(sy.f(x0, us)), rtol=1e-12, atol=1e-12
+    )

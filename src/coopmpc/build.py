@@ -169,7 +169,9 @@ def _ik_seed(scenario: Scenario, system: System, limits: Limits, i: int, pose: n
         return np.asarray(spec.q_seed, float)
     sl = system.q_slices[i]
     lo, hi = limits.q_lower[sl], limits.q_upper[sl]
-    seed = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+    bounded = np.isfinite(lo) & np.isfinite(hi)
+    seed = np.zeros(len(lo))
+    seed[bounded] = 0.5 * (lo[bounded] + hi[bounded])
     p_O = (np.asarray(pose) @ system.S)[:3]
     for k, dof in enumerate(spec.base.dofs):
         if dof in ("x", "y", "z"):
