@@ -24,36 +24,6 @@ from typing import Any
 
 import numpy as np
 
-ARRAYS = (
-    "t",
-    "x",
-    "object_pose",
-    "object_velocity",
-    "q",
-    "ee_pose",
-    "t_sample",
-    "u",
-    "solve_time",
-    "solver_status",
-    "fallback",
-    "iterations",
-    "x_des",
-    "u_lower",
-    "u_upper",
-    "torque",
-    "torque_lower",
-    "torque_upper",
-    "body_center",
-    "body_shape",
-    "obstacle_center",
-    "obstacle_shape",
-    "constraint",
-    "constraint_lower",
-    "constraint_upper",
-    "det_JJt",
-    "qdot",
-    "grasp_residual",
-)
 PER_POINT = (
     "x",
     "object_pose",
@@ -84,6 +54,7 @@ PER_SAMPLE = (
     "torque_lower",
     "torque_upper",
 )
+ARRAYS = ("t", "t_sample", *PER_POINT, *PER_SAMPLE)
 
 
 @dataclass
