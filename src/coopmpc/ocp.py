@@ -333,7 +333,14 @@ class OptimalControlProblem:
                 raise ValueError(
                     f"situation.{key} has shape {np.shape(getattr(situation, key))}; it needs {shape}"
                 )
-        self.situation = situation
+        previous, self.situation = getattr(self, "situation", None), situation
+        if previous is not None and all(
+            np.array_equal(getattr(previous, k), getattr(situation, k))
+            for k in ("x_des", "Q_diag", "R_diag", "theta", "P_diag")
+        ):  # only obstacles, gamma or bounds changed: the goal's wrench and P stay
+            self.version += 1
+            self._update_bounds()
+            return
         self.x_des = np.asarray(situation.x_des, float)
         self.Q, self.R = np.diag(situation.Q_diag), np.diag(situation.R_diag)
         self.u_hold = system.holding_wrench(self.x_des, situation.theta)
@@ -353,8 +360,7 @@ class OptimalControlProblem:
         else:
             self.P = np.diag(situation.P_diag)
         self.version += 1
-        if self._row_blocks:
-            self._update_bounds()
+        self._update_bounds()
 
     def set_goal(self, pose: np.ndarray, q_des: np.ndarray | None = None) -> None:
         """A new goal pose of the object; q_des by inverse kinematics from the current one."""
@@ -535,6 +541,8 @@ class OptimalControlProblem:
         return np.concatenate(lows), np.concatenate(highs)
 
     def _update_bounds(self) -> None:
+        if not self._row_blocks:  # before the transcription
+            return
         self.lbg, self.ubg = self._bounds()
         u_lo, u_hi, _ = input_constraints(self.system, self.situation.limits, self.config.input_set)
         lbw, ubw = np.full(self.layout.nw, -np.inf), np.full(self.layout.nw, np.inf)

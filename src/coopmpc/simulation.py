@@ -126,6 +126,7 @@ class _Recorder:
         self.u_bounds: list[tuple[np.ndarray, np.ndarray]] = []
         self.state_bounds: list[tuple[np.ndarray, np.ndarray]] = []  # per sample (the limits in force)
         self.torque: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (tau, lower, upper)
+        self._bounds_version = -1
 
     def sample(self, t: float, x: np.ndarray, info: StepInfo) -> None:
         """Record the decision taken at t (with the situation in force then)."""
@@ -134,8 +135,10 @@ class _Recorder:
         self.goal.append(ocp.x_des.copy())
         u0 = ocp.layout.u_index(0)
         self.u_bounds.append((ocp.lbw[u0].copy(), ocp.ubw[u0].copy()))
-        cs = ocp.state_set.with_limits(ocp.system, ocp.situation.limits)
-        self.state_bounds.append((cs.lower, cs.upper))
+        if self._bounds_version != ocp.version:  # the limits in force, recomputed when they change
+            cs = ocp.state_set.with_limits(ocp.system, ocp.situation.limits)
+            self._bounds, self._bounds_version = (cs.lower, cs.upper), ocp.version
+        self.state_bounds.append(self._bounds)
         if ocp.torque_set is not None:
             _, _, torque = input_constraints(ocp.system, ocp.situation.limits, ocp.config.input_set)
             tau = np.array(ocp.torque_set.function(x, info.u)).ravel()
