@@ -239,7 +239,7 @@ BAD = [
         ["initial state", "speed bound"],
     ),
     # typos
-    ("unknown top-level field", _set("obstacle", []), ["obstacle", "Extra inputs"]),
+    ("unknown top-level field", _set("obstacle", []), ["obstacle: not a field; did you mean 'obstacles'?"]),
     ("unknown controller field", _set("controller/horizn", 0.3), ["controller.horizn"]),
     ("unknown agent field", _set("agents/0/graps", {"xyz": [0, 0, -0.5]}), ["agents[0].graps"]),
     ("unknown weights field", _set("controller/weights/Qf", 1.0), ["controller.weights.Qf"]),

@@ -27,7 +27,7 @@ from coopmpc.constraints import (
 )
 from coopmpc.object import Body, RigidObject
 from coopmpc.ocp import OcpConfig, OptimalControlProblem, Situation
-from coopmpc.robots import Chain, Joint, Link, base_joints, resolve_urdf, urdf_joints, urdf_links
+from coopmpc.robots import Chain, Joint, Link, UrdfError, base_joints, resolve_urdf, urdf_joints, urdf_links
 from coopmpc.scenario import AgentSpec, Scenario, ScenarioError, Vec3, spd_matrix
 from coopmpc.solvers import SolverOptionsError, validate_options
 from coopmpc.system import Agent, Grasp, System
@@ -122,7 +122,12 @@ def build_system(scenario: Scenario) -> tuple[System, list[str | None]]:
         scenario.gravity,
         scenario.object.com,
     )
-    built = [_agent(a, scenario.gravity) for a in scenario.agents]
+    built = []
+    for i, a in enumerate(scenario.agents):
+        try:
+            built.append(_agent(a, scenario.gravity))
+        except (UrdfError, FileNotFoundError) as e:
+            raise ValueError(f"agents[{i}] ({a.name}).arm.urdf: {e}") from None
     grasps = [Grasp(a.grasp.xyz, a.grasp.euler) for a in scenario.agents]
     return System(obj, [b[0] for b in built], grasps, tuple(scenario.task)), [b[1] for b in built]
 

@@ -36,9 +36,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     options = _solver_options(args.option)
-    validate_options(
-        args.solver or scenario.controller.solver, {**scenario.controller.solver_options, **options}
-    )
+    solver = args.solver or scenario.controller.solver
+    own = scenario.controller.solver_options if solver == scenario.controller.solver else {}
+    validate_options(solver, {**own, **options})
     problem = build(scenario)
     out = Path(args.out or Path("runs") / scenario.name)
     print(

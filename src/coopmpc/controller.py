@@ -52,14 +52,10 @@ class Controller:
         """A new goal pose of the object (q_des by inverse kinematics unless given)."""
         self.ocp.set_goal(pose, q_des)
 
-    def set_obstacles(
-        self,
-        centers: np.ndarray | None = None,
-        velocities: np.ndarray | None = None,
-        shapes: np.ndarray | None = None,
-    ) -> None:
-        """Where the obstacles are now: centres (Z, 3), velocities (Z, 3), shape matrices (Z, 3, 3)."""
-        self.ocp.set_obstacles(centers, velocities, shapes)
+    def set_obstacles(self, **obstacles: np.ndarray) -> None:
+        """Where the obstacles are now: ``centers`` (Z, 3), ``velocities`` (Z, 3), ``shapes``
+        (Z, 3, 3), any of them (see :meth:`~coopmpc.ocp.OptimalControlProblem.set_obstacles`)."""
+        self.ocp.set_obstacles(**obstacles)
 
     def set_parameters(self, **values: object) -> None:
         """Weights, load, barrier decay or bounds by name (see

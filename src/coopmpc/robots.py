@@ -384,9 +384,39 @@ def resolve_urdf(path: str, base_dir: Path) -> Path:
     )
 
 
+class UrdfError(ValueError):
+    """A URDF file could not be read; the message names the file and what is wrong."""
+
+
+def _urdf_root(path: str | Path) -> ET.Element:
+    """The parsed ``<robot>`` element of a URDF, or :class:`UrdfError` naming the file."""
+    path = Path(path)
+    if path.is_dir():
+        raise UrdfError(f"URDF {path} is a folder, not a URDF file")
+    if not path.is_file():
+        raise UrdfError(f"URDF {path} does not exist")
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as e:
+        raise UrdfError(f"URDF {path} is not valid XML: {e}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise UrdfError(f"URDF {path} cannot be read: {e}") from None
+    if root.tag != "robot":
+        raise UrdfError(f"URDF {path} has <{root.tag}> at its root, not <robot>: not a URDF file")
+    return root
+
+
 def urdf_links(path: str | Path) -> dict[str, Link]:
     """Every link of a URDF with its mass, centre of mass and inertia (rotated into the link frame)."""
-    tree = ET.parse(path).getroot()
+    try:
+        return _urdf_links(_urdf_root(path))
+    except (AttributeError, KeyError, TypeError, ValueError) as e:
+        if isinstance(e, UrdfError):
+            raise
+        raise UrdfError(f"URDF {path}: a <link>'s <inertial> is incomplete or malformed ({e!r})") from None
+
+
+def _urdf_links(tree: ET.Element) -> dict[str, Link]:
     links: dict[str, Link] = {}
     for el in tree.findall("link"):
         inertial = el.find("inertial")
@@ -417,14 +447,25 @@ def urdf_joints(path: str | Path, root_link: str, tip_link: str) -> list[Joint]:
     transforms and masses); ``continuous`` joints become unbounded revolute joints.
     The root link's own inertia is not part of the chain (see :func:`urdf_links`).
     """
-    tree = ET.parse(path).getroot()
+    tree = _urdf_root(path)
     links = urdf_links(path)
+    try:
+        return _urdf_chain(path, tree, links, root_link, tip_link)
+    except (AttributeError, KeyError, TypeError, ValueError) as e:
+        if isinstance(e, UrdfError):
+            raise
+        raise UrdfError(f"URDF {path}: a <joint> on the chain is incomplete or malformed ({e!r})") from None
+
+
+def _urdf_chain(
+    path: str | Path, tree: ET.Element, links: dict[str, Link], root_link: str, tip_link: str
+) -> list[Joint]:
     by_child = {el.find("child").get("link"): el for el in tree.findall("joint")}
     path_joints = []
     link = tip_link
     while link != root_link:
         if link not in by_child:
-            raise ValueError(f"URDF {path}: link '{tip_link}' is not below '{root_link}'")
+            raise UrdfError(f"URDF {path}: link '{tip_link}' is not below '{root_link}'")
         el = by_child[link]
         path_joints.append(el)
         link = el.find("parent").get("link")
@@ -433,7 +474,7 @@ def urdf_joints(path: str | Path, root_link: str, tip_link: str) -> list[Joint]:
         kind = el.get("type")
         kind = {"continuous": "revolute"}.get(kind, kind)
         if kind not in ("revolute", "prismatic", "fixed"):
-            raise ValueError(f"URDF {path}: joint '{el.get('name')}' of type {kind} is not supported")
+            raise UrdfError(f"URDF {path}: joint '{el.get('name')}' of type {kind} is not supported")
         origin = el.find("origin")
         axis = el.find("axis")
         limit = el.find("limit")

@@ -10,6 +10,8 @@ the model and problem (and checks its physics). See ``docs/scenarios.md`` for th
 from __future__ import annotations
 
 import copy
+import difflib
+import typing
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -20,6 +22,7 @@ import yaml
 from pydantic import (
     AfterValidator,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     ValidationError,
@@ -31,11 +34,32 @@ from coopmpc.geometry import ellipsoid_shape, euler_to_rotation
 from coopmpc.robots import Link
 from coopmpc.system import selection_matrix
 
-Vec3 = tuple[float, float, float]
-
 
 class ScenarioError(ValueError):
     """A scenario was rejected; the message names the field and the fix."""
+
+
+#: Largest magnitude of a coordinate, a length or a mass in a scenario (m, kg): beyond it a value
+#: is a typo, and the model's arithmetic would lose all precision.
+LARGEST = 1e6
+#: The largest teams and scenes validated (a larger one is refused, not left to build for minutes).
+MAX_AGENTS = 16
+MAX_OBSTACLES = 100
+MAX_JOINTS = 40
+
+
+def _three(v: Any) -> Any:
+    """A 3-vector: exactly three finite numbers, each of magnitude at most LARGEST."""
+    if isinstance(v, (list, tuple)):
+        if len(v) != 3:
+            raise ValueError(f"needs 3 numbers [x, y, z], got {len(v)}")
+        for x in v:
+            if isinstance(x, (int, float)) and not isinstance(x, bool) and abs(x) > LARGEST:
+                raise ValueError(f"{x:g} is beyond {LARGEST:g} in magnitude")
+    return v
+
+
+Vec3 = Annotated[tuple[float, float, float], BeforeValidator(_three)]
 
 
 def spd_matrix(matrix: Any, field: str, allow_psd: bool = False) -> np.ndarray:
@@ -63,15 +87,16 @@ SpdInertia = Annotated[list[list[float]] | Vec3, AfterValidator(_check_spd_inert
 
 
 class Strict(BaseModel):
-    """Base model: unknown fields are errors (a typo must not be silently ignored)."""
+    """Base model: unknown fields are errors (a typo must not be silently ignored), and every
+    number must be finite (NaN and infinity are rejected)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Inertial(Strict):
     """Mass, centre of mass and inertia about it (3x3 or diagonal), in the link frame."""
 
-    mass: float = Field(ge=0)
+    mass: float = Field(ge=0, le=LARGEST)
     com: Vec3 = (0.0, 0.0, 0.0)
     inertia: list[list[float]] | Vec3 = (0.0, 0.0, 0.0)
 
@@ -120,7 +145,7 @@ class JointSpec(Strict):
 class ArmSpec(Strict):
     """A serial arm: joints listed here, or a URDF chain from ``root`` to ``tip``."""
 
-    joints: list[JointSpec] | None = None
+    joints: list[JointSpec] | None = Field(None, max_length=MAX_JOINTS)
     urdf: str | None = None
     root: str | None = None
     tip: str | None = None
@@ -143,7 +168,7 @@ class BaseSpec(Strict):
     """
 
     dofs: list[Literal["x", "y", "z", "phi", "theta", "psi"]]
-    mass: float | None = Field(gt=0)
+    mass: float | None = Field(gt=0, le=LARGEST)
     inertia: SpdInertia = (1.0, 1.0, 1.0)
     mount: Origin = Origin()
 
@@ -160,6 +185,8 @@ class EllipsoidSpec(Strict):
     def _positive(cls, v: Vec3) -> Vec3:
         if min(v) <= 0:
             raise ValueError(f"semi_axes must be positive, got {list(v)}")
+        if max(v) / min(v) > 1e6:
+            raise ValueError(f"semi_axes {list(v)} differ by more than 1e6: give the body a finite thickness")
         return v
 
     @property
@@ -190,10 +217,25 @@ class Bounds(Strict):
     An entry ``urdf`` takes the joint's limit from the URDF of a URDF arm.
     """
 
-    q_lower: list[float | None | FromUrdf]
-    q_upper: list[float | None | FromUrdf]
-    qdot_max: list[float | FromUrdf]
-    u_max: list[float]
+    q_lower: list[float | None | FromUrdf] = Field(max_length=MAX_JOINTS)
+    q_upper: list[float | None | FromUrdf] = Field(max_length=MAX_JOINTS)
+    qdot_max: list[float | FromUrdf] = Field(max_length=MAX_JOINTS)
+    u_max: list[float] = Field(max_length=6)
+
+    @field_validator("qdot_max", "u_max")
+    @classmethod
+    def _positive_bounds(cls, v: list) -> list:
+        bad = [x for x in v if x != "urdf" and not 0 < x <= LARGEST]
+        if bad:
+            raise ValueError(f"every entry must be positive (and at most {LARGEST:g}), got {bad}")
+        return v
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Bounds:
+        for k, (lo, hi) in enumerate(zip(self.q_lower, self.q_upper, strict=False)):
+            if isinstance(lo, float) and isinstance(hi, float) and lo >= hi:
+                raise ValueError(f"q_lower[{k}] = {lo:g} is not below q_upper[{k}] = {hi:g}")
+        return self
 
 
 class AgentSpec(Strict):
@@ -215,7 +257,7 @@ class AgentSpec(Strict):
         None, description="where the inverse kinematics of q0: auto starts (default: arms mid-range)"
     )
     bounds: Bounds
-    det_min: float = Field(gt=0, description="epsilon of |det(J J^T)| >= epsilon")
+    det_min: float = Field(gt=0, le=LARGEST, description="epsilon of |det(J J^T)| >= epsilon")
     resolution: Literal["inertia"] | list[float] = Field(
         "inertia",
         description="redundancy resolution of an agent with more joints than task coordinates: "
@@ -235,7 +277,7 @@ class ObjectSpec(Strict):
     """The grasped object: mass, inertia about its centre of mass, the centre of mass in the
     object frame (default at its origin, as in the paper) and its bounding ellipsoid."""
 
-    mass: float = Field(gt=0)
+    mass: float = Field(gt=0, le=LARGEST)
     inertia: SpdInertia
     com: Vec3 = (0.0, 0.0, 0.0)
     body: EllipsoidSpec
@@ -244,23 +286,40 @@ class ObjectSpec(Strict):
 class Weights(Strict):
     """Cost weights: a scalar (times identity) or a diagonal list."""
 
-    Q: float | list[float]
-    R: float | list[float]
+    Q: float | list[float] = Field(description="state weights, >= 0")
+    R: float | list[float] = Field(description="input weights, > 0")
     P: Literal["riccati", "Q"] | float | list[float] = "riccati"
     input_cost: Literal["offset", "absolute"] = Field(
         "offset", description="offset: (u - u_des)^T R (u - u_des); absolute: the paper's u^T R u"
     )
     terminal_alpha: float | None = Field(None, gt=0, description="terminal set e^T P e <= alpha")
 
+    @model_validator(mode="after")
+    def _signs(self) -> Weights:
+        for key, lowest, strict in (("Q", 0.0, False), ("R", 0.0, True), ("P", 0.0, False)):
+            v = getattr(self, key)
+            if isinstance(v, str):
+                continue
+            values = v if isinstance(v, list) else [v]
+            bad = [x for x in values if (x <= lowest if strict else x < lowest) or x > LARGEST]
+            if bad:
+                need = "positive" if strict else "non-negative"
+                raise ValueError(f"{key}: weights must be {need} (and at most {LARGEST:g}), got {bad[:5]}")
+        return self
+
+
+MAX_INTERVALS = 1000  # shooting intervals of one horizon
+MAX_SAMPLES = 10_000_000  # samples of one closed loop
+
 
 class ControllerSpec(Strict):
     """Sampled-data NMPC settings."""
 
-    h: float = Field(gt=0, description="sampling period [s]")
+    h: float = Field(ge=1e-4, le=100, description="sampling period [s]")
     horizon: float = Field(gt=0, description="prediction horizon T_p [s]")
     duration: float = Field(gt=0, description="closed-loop simulated time [s]")
     weights: Weights
-    rk_substeps: int = Field(2, ge=1)
+    rk_substeps: int = Field(2, ge=1, le=50)
     input_set: Literal["box", "torque"] = "box"
     solver: str = "ipopt"
     solver_options: dict[str, Any] = {}
@@ -290,6 +349,10 @@ class ControllerSpec(Strict):
         n = self.horizon / self.h
         if abs(n - round(n)) > 1e-9 or round(n) < 1:
             raise ValueError(f"horizon {self.horizon} must be a positive multiple of h = {self.h}")
+        if round(n) > MAX_INTERVALS:
+            raise ValueError(f"horizon {self.horizon} is {round(n)} intervals of h; at most {MAX_INTERVALS}")
+        if self.duration / self.h > MAX_SAMPLES:
+            raise ValueError(f"duration {self.duration} is more than {MAX_SAMPLES} samples of h = {self.h}")
         return self
 
     @property
@@ -305,11 +368,19 @@ class Scenario(Strict):
     description: str = ""
     notes: str = ""
     gravity: Vec3 = (0.0, 0.0, -9.81)
+
+    @field_validator("gravity")
+    @classmethod
+    def _earthly(cls, v: Vec3) -> Vec3:
+        if np.linalg.norm(v) > 1000:
+            raise ValueError(f"gravity {list(v)} is above 1000 m/s^2 in magnitude: give it in m/s^2")
+        return v
+
     task: list[str]
     theta_max: float = Field(1.3, gt=0, lt=np.pi / 2, description="theta-bar of Problem 1")
     object: ObjectSpec
-    agents: list[AgentSpec] = Field(min_length=1)
-    obstacles: list[ObstacleSpec] = []
+    agents: list[AgentSpec] = Field(min_length=1, max_length=MAX_AGENTS)
+    obstacles: list[ObstacleSpec] = Field([], max_length=MAX_OBSTACLES)
     object_pose0: list[float]
     object_velocity0: list[float] | None = None
     object_pose_des: list[float]
@@ -419,12 +490,44 @@ def builtin_scenarios() -> list[str]:
     return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".yaml"))
 
 
+def _model_at(loc: tuple) -> type[BaseModel] | None:
+    """The schema model that holds the field at ``loc`` (list indices skipped), if any."""
+    model: type[BaseModel] | None = Scenario
+    for part in loc:
+        if isinstance(part, int) or model is None:
+            continue
+        field = model.model_fields.get(part)
+        if field is None:
+            return None
+        model = _first_model(field.annotation)
+    return model
+
+
+def _first_model(annotation: Any) -> type[BaseModel] | None:
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in typing.get_args(annotation):
+        found = _first_model(arg)
+        if found is not None:
+            return found
+    return None
+
+
 def _format_validation(e: ValidationError, source: str) -> str:
     lines = [f"scenario {source} is invalid:"]
     for err in e.errors():
         loc = ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in err["loc"]).replace(".[", "[")
         msg = err["msg"].removeprefix("Value error, ")
-        lines.append(f"  {loc or '(top level)'}: {msg}")
+        if err["type"] == "extra_forbidden":
+            parent = _model_at(err["loc"][:-1])
+            fields = list(parent.model_fields) if parent else []
+            close = difflib.get_close_matches(str(err["loc"][-1]), fields, n=1)
+            msg = "not a field" + (
+                f"; did you mean '{close[0]}'?" if close else f"; the fields here are {fields}"
+            )
+        elif err["type"] == "finite_number":
+            msg = "must be a finite number (not NaN or infinity)"
+        lines.append(f"  {loc}: {msg}" if loc else f"  {msg}")
     return "\n".join(lines)
 
 
@@ -473,20 +576,144 @@ def builtin_text(name: str) -> str:
     return _builtin_file(name).read_text()
 
 
+#: Limits of a scenario file, checked before it is validated (so no file can hang the loader).
+MAX_FILE_BYTES = 4_000_000
+MAX_DEPTH = 32
+MAX_LIST = 10_000
+MAX_VALUES = 200_000
+
+
+def _child_path(path: str, key: str | int) -> str:
+    if isinstance(key, int):
+        return f"{path}[{key}]"
+    return f"{path}.{key}" if path else str(key)
+
+
+def _scan_yaml(text: str, source: str) -> None:
+    """Check a YAML text's shape from its parse events, before anything is built from it.
+
+    Rejects (naming the field) duplicate keys, nesting deeper than MAX_DEPTH, lists longer
+    than MAX_LIST and more than MAX_VALUES values in all, aliases expanded (so an alias bomb
+    is refused too). The events come from libyaml and need no recursion.
+    """
+    stack: list[dict] = []  # open containers: kind, path, keys, key, expect_key, index, start, anchor
+    anchors: dict[str, int] = {}
+    total = 0
+
+    def fail(path: str, what: str) -> None:
+        where = f"{path}: " if path else ""
+        raise ScenarioError(f"scenario {source} is invalid:\n  {where}{what}")
+
+    def node_path() -> str:
+        if not stack:
+            return ""
+        top = stack[-1]
+        if top["kind"] == "seq":
+            return _child_path(top["path"], top["index"])
+        return top["path"] if top["expect_key"] else _child_path(top["path"], top["key"])
+
+    def done() -> None:
+        if not stack:
+            return
+        top = stack[-1]
+        if top["kind"] == "seq":
+            top["index"] += 1
+            if top["index"] > MAX_LIST:
+                fail(top["path"], f"a list of more than {MAX_LIST} entries")
+        else:
+            top["expect_key"] = not top["expect_key"]
+
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+    for event in yaml.parse(text, Loader=loader):
+        if isinstance(event, (yaml.ScalarEvent, yaml.AliasEvent, yaml.CollectionStartEvent)):
+            path = node_path()
+            if stack and stack[-1]["kind"] == "map" and stack[-1]["expect_key"]:
+                top = stack[-1]
+                if not isinstance(event, yaml.ScalarEvent):
+                    fail(top["path"], "a key must be a plain name, not a list or a mapping")
+                if event.value in top["keys"]:
+                    fail(_child_path(top["path"], event.value), "this key appears twice; keep one")
+                top["keys"].add(event.value)
+                top["key"] = event.value
+                top["expect_key"] = False
+                continue
+            if isinstance(event, yaml.AliasEvent):
+                total += anchors.get(event.anchor, 1)
+            else:
+                total += 1
+            if total > MAX_VALUES:
+                fail(path, f"the file holds more than {MAX_VALUES} values (aliases expanded)")
+            if isinstance(event, yaml.CollectionStartEvent):
+                if len(stack) >= MAX_DEPTH:
+                    fail(path, f"nested more than {MAX_DEPTH} levels deep")
+                kind = "seq" if isinstance(event, yaml.SequenceStartEvent) else "map"
+                stack.append(
+                    {
+                        "kind": kind,
+                        "path": path,
+                        "keys": set(),
+                        "key": None,
+                        "expect_key": True,
+                        "index": 0,
+                        "start": total,
+                        "anchor": event.anchor,
+                    }
+                )
+                continue
+            if event.anchor:
+                anchors[event.anchor] = 1
+            done()
+        elif isinstance(event, yaml.CollectionEndEvent):
+            top = stack.pop()
+            if top["anchor"]:
+                anchors[top["anchor"]] = total - top["start"] + 1
+            done()
+
+
+def _read_text(path: Path) -> str:
+    """The text of a scenario file, or a ScenarioError naming the file and what is wrong."""
+    if path.is_dir():
+        raise ScenarioError(
+            f"scenario {path} is a folder, not a scenario file: give the path of a .yaml file"
+        )
+    if not path.exists():
+        raise ScenarioError(f"scenario file {path} does not exist")
+    try:
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ScenarioError(
+                f"scenario {path} is {size / 1e6:.1f} MB; a scenario file is at most "
+                f"{MAX_FILE_BYTES / 1e6:g} MB"
+            )
+        raw = path.read_bytes()
+    except OSError as e:
+        raise ScenarioError(f"scenario {path} cannot be read: {e.strerror}") from None
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise ScenarioError(
+            f"scenario {path} is not UTF-8 text (byte {e.start}: {e.reason}); save it as UTF-8 YAML"
+        ) from None
+
+
+def parse_yaml(text: str, source: str) -> dict:
+    """The mapping of a scenario's YAML text, its shape checked first (see :func:`_scan_yaml`)."""
+    try:
+        _scan_yaml(text, source)
+        data = yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+    except yaml.YAMLError as e:
+        raise ScenarioError(f"scenario {source} is not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ScenarioError(f"scenario {source} must be a YAML mapping of fields (name: ..., agents: ...)")
+    return data
+
+
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load a built-in scenario by name (see :func:`builtin_scenarios`) or a YAML file by path."""
     path = Path(name_or_path)
     if path.suffix in (".yaml", ".yml") or path.exists():
-        if not path.exists():
-            raise ScenarioError(f"scenario file {path} does not exist")
-        text, base_dir, source = path.read_text(), path.parent.resolve(), str(path)
+        text, base_dir, source = _read_text(path), path.parent.resolve(), str(path)
     else:
         ref = _builtin_file(str(name_or_path))
         text, base_dir, source = ref.read_text(), Path(str(ref)).parent, f"'{name_or_path}'"
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        raise ScenarioError(f"scenario {source} is not valid YAML: {e}") from None
-    if not isinstance(data, dict):
-        raise ScenarioError(f"scenario {source} must be a YAML mapping of fields")
-    return parse_scenario(data, source, base_dir)
+    return parse_scenario(parse_yaml(text, source), source, base_dir)

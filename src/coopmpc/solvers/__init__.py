@@ -95,12 +95,11 @@ def validate_options(name: str, options: dict[str, Any]) -> BackendOptions:
             key = ".".join(str(p) for p in err["loc"])
             if err["type"] == "extra_forbidden":
                 fields = list(model.model_fields)
-                if "." in key:  # a nested model (hpipm.x): its own fields
-                    head = key.split(".")[0]
-                    sub = model.model_fields.get(head)
+                if len(err["loc"]) > 1:  # a nested model (hpipm.x): its own fields
+                    sub = model.model_fields.get(str(err["loc"][0]))
                     annotation = getattr(sub, "annotation", None)
                     fields = list(getattr(annotation, "model_fields", {}))
-                close = difflib.get_close_matches(key.split(".")[-1], fields, n=1)
+                close = difflib.get_close_matches(str(err["loc"][-1]), fields, n=1)
                 hint = f"; did you mean '{close[0]}'?" if close else f"; {name} options are {fields}"
                 lines.append(f"{key}: not an option of {name}{hint}")
             else:
