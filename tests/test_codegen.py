@@ -212,3 +212,51 @@ def test_no_warning_when_compiled(tmp_path: Path) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         compile_function(make_function(name="quiet"), cache_dir=tmp_path)
+
+
+def _in_child(cache: Path, body: str) -> subprocess.CompletedProcess:
+    """Run ``body`` in a new Python process with this folder's test helpers importable: a library
+    damaged under a process that has it mapped would crash that process, not the test session."""
+    script = (
+        "import sys, warnings; sys.path.insert(0, sys.argv[2])\n"
+        "import numpy as np\n"
+        "from test_codegen import X0, P0, make_function\n"
+        "from coopmpc.codegen import CacheWarning, compile_function_info\n" + body
+    )
+    env = {k: v for k, v in os.environ.items() if k != "COOPMPC_CACHE"}
+    return subprocess.run(
+        [sys.executable, "-c", script, str(cache), str(Path(__file__).parent)],
+        capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
+
+
+@needs_compiler
+@pytest.mark.parametrize("damage", ["truncated", "flipped", "record missing"])
+def test_a_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path: Path, damage: str) -> None:
+    """A library truncated to half (a full disk, a killed copy) used to kill every later run with
+    SIGBUS when mapped; it is now checked before loading and rebuilt, with one warning."""
+    first = _in_child(
+        tmp_path, "print(compile_function_info(make_function(), cache_dir=sys.argv[1]).library)"
+    )
+    library = Path(first.stdout.strip())
+    record = library.with_name(library.name + ".sha256")
+    assert first.returncode == 0 and library.exists() and record.exists(), first.stderr[-1000:]
+    data = library.read_bytes()
+    if damage == "truncated":
+        library.write_bytes(data[: len(data) // 2])
+    elif damage == "flipped":
+        library.write_bytes(data[:100] + bytes([data[100] ^ 0xFF]) + data[101:])
+    else:
+        record.unlink()
+    out = _in_child(
+        tmp_path,
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always')\n"
+        "    r = compile_function_info(make_function(), cache_dir=sys.argv[1])\n"
+        "ok = np.allclose(np.array(r.function(X0, P0)[0]), np.array(make_function()(X0, P0)[0]))\n"
+        "print(r.status, ok, sum(issubclass(x.category, CacheWarning) for x in w))\n"
+        "print(compile_function_info(make_function(), cache_dir=sys.argv[1]).status)\n",
+    )
+    assert out.returncode == 0, out.stderr[-1000:]
+    assert out.stdout.split() == ["compiled", "True", "1", "hit"]
+    assert not list(tmp_path.glob(".*tmp"))

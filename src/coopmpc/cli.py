@@ -27,10 +27,25 @@ def _solver_options(pairs: list[str]) -> dict:
     return options
 
 
+def _check_writable(folder: Path) -> None:
+    """The output folder exists (made if needed) and takes a file, before anything runs."""
+    import tempfile
+
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".coopmpc-write-test-"):
+            pass
+    except OSError as e:
+        raise ValueError(
+            f"output folder {folder} cannot be written ({e.strerror or e}); choose another with --out"
+        ) from None
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from coopmpc import build, progress_printer, simulate
     from coopmpc.analysis.metrics import compute_metrics, format_metrics
     from coopmpc.analysis.plots import plot_result
+    from coopmpc.files import write_text_atomic
     from coopmpc.scenario import load_scenario
     from coopmpc.solvers import validate_options
 
@@ -39,8 +54,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     solver = args.solver or scenario.controller.solver
     own = scenario.controller.solver_options if solver == scenario.controller.solver else {}
     validate_options(solver, {**own, **options})
-    problem = build(scenario)
     out = Path(args.out or Path("runs") / scenario.name)
+    _check_writable(out)
+    problem = build(scenario)
     print(
         f"coopmpc {__version__}: running {scenario.name} with {args.solver or scenario.controller.solver}"
         f" for {args.duration or scenario.controller.duration} s; results in {out}/",
@@ -55,7 +71,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         solver_options=options,
     )
     metrics = compute_metrics(result)
-    (out / "metrics.json").write_text(json.dumps(metrics.as_dict(), indent=2))
+    write_text_atomic(out / "metrics.json", json.dumps(metrics.as_dict(), indent=2))
     if not args.no_plots:
         plot_result(result, out)
     print(format_metrics(metrics))
@@ -161,6 +177,9 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # the machine, not the input: a full disk, a folder gone
+        print(f"error: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -24,7 +24,12 @@ How it works
 
 Cache folder: ``cache_dir`` if given, else ``$COOPMPC_CACHE`` if set, else ``~/.cache/coopmpc``.  Entries
 are never overwritten or modified once written (their content is fixed by their name), so the folder can be
-deleted at any time to reclaim space.
+deleted at any time to reclaim space.  Next to each library, ``<library>.sha256`` records its size and
+SHA-256 when it was compiled; a hit reads the library as bytes and checks both before it is loaded (a
+truncated library, as a full disk or a killed copy leaves it, would kill the process with SIGBUS when
+mapped), and a library that fails the check, or has no record, is rebuilt with a :class:`CacheWarning`.
+Concurrent processes (parallel runs, a campaign's workers) share the folder safely: every file is written
+to a temporary name and moved into place atomically.
 
 Compiler: ``$CC`` if set (it may carry arguments, e.g. ``CC="ccache gcc"``), else ``cc``, else ``gcc``.  The
 flags ``-fPIC -shared`` (and ``-lm``) are always added; ``flags`` only chooses optimisation and extra
@@ -81,9 +86,12 @@ from typing import Literal
 
 import casadi as ca
 
+from coopmpc.files import write_text_atomic
+
 __all__ = [
     "DEFAULT_FLAGS",
     "CacheStatus",
+    "CacheWarning",
     "CompileResult",
     "CompileWarning",
     "compile_function",
@@ -109,6 +117,39 @@ CacheStatus = Literal["hit", "compiled", "fallback"]
 
 class CompileWarning(UserWarning):
     """A function could not be compiled; the original (virtual-machine) function is used instead."""
+
+
+class CacheWarning(UserWarning):
+    """A cached library was damaged (truncated, altered) or unverifiable and is rebuilt."""
+
+
+def _record(library: Path) -> Path:
+    """The file next to a library holding its size and SHA-256, written when it was compiled."""
+    return library.with_name(library.name + ".sha256")
+
+
+def _checksum(path: Path) -> tuple[int, str]:
+    data = path.read_bytes()
+    return len(data), hashlib.sha256(data).hexdigest()
+
+
+def _damage(library: Path) -> str | None:
+    """Why a cached library must not be loaded (None: it is as written). Read as bytes, never
+    mapped: a truncated shared library mapped by the loader kills the process with SIGBUS."""
+    try:
+        recorded = _record(library).read_text().split()
+        size, checksum = int(recorded[0]), recorded[1]
+    except (OSError, ValueError, IndexError):
+        return "no checksum recorded"
+    try:
+        actual = library.stat().st_size
+        if actual != size:
+            return f"{actual} bytes, {size} written"
+        if _checksum(library)[1] != checksum:
+            return "its checksum differs from the one written"
+    except OSError as e:
+        return f"unreadable: {e.strerror}"
+    return None
 
 
 @dataclass(frozen=True)
@@ -194,15 +235,6 @@ def max_source_megabytes() -> float:
     return float(os.environ.get("COOPMPC_COMPILE_MAX_MB", "40"))
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def _compile(
     fn: ca.Function, cache_dir: Path | str | None, flags: Sequence[str], with_derivatives: bool
 ) -> CompileResult:
@@ -229,10 +261,16 @@ def _compile(
     library = folder / f"{name}-{digest}{_LIB_SUFFIX}"
 
     if library.exists():
-        try:
-            return CompileResult(ca.external(name, str(library)), "hit", library, digest)
-        except RuntimeError:
-            pass  # unreadable or foreign file: rebuild it below (os.replace swaps it atomically)
+        damage = _damage(library)
+        if damage is None:
+            try:
+                return CompileResult(ca.external(name, str(library)), "hit", library, digest)
+            except RuntimeError:
+                damage = "it does not load"
+        # rebuilt below (os.replace swaps it atomically; a concurrent reader keeps its mapping)
+        warnings.warn(
+            f"cached library {library} is unusable ({damage}): rebuilding it", CacheWarning, stacklevel=3
+        )
 
     megabytes = len(source) / 1e6
     limit = max_source_megabytes()
@@ -247,7 +285,7 @@ def _compile(
     tmp_lib = folder / f".{library.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        _write_atomic(c_file, source)  # kept next to the library for inspection and debugging
+        write_text_atomic(c_file, source)  # kept next to the library for inspection and debugging
         start = time.perf_counter()
         proc = subprocess.run(
             [*command, str(c_file), "-o", str(tmp_lib), *_LIBS], capture_output=True, text=True, check=False
@@ -260,7 +298,9 @@ def _compile(
                 f"{proc.returncode}):\n{tail}\nCheck the flags, or install gcc or set CC to a C compiler"
             )
             return CompileResult(fn, "fallback", None, digest)
+        size, checksum = _checksum(tmp_lib)
         os.replace(tmp_lib, library)
+        write_text_atomic(_record(library), f"{size} {checksum}\n")
     except OSError as exc:
         _warn(
             f"cannot compile CasADi function {name!r} with {compiler!r} into {folder}: {exc}; install gcc, "

@@ -16,13 +16,13 @@ wall time, completeness).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from coopmpc.files import atomic_write
 
 PER_POINT = (
     "x",
@@ -76,15 +76,15 @@ class Result:
         return bool(self.meta.get("complete", False))
 
     def save(self, path: str | Path) -> Path:
-        """Write atomically (a crash mid-write never leaves a broken file)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-        os.close(fd)
-        with open(tmp, "wb") as fh:
+        """Write atomically (:func:`coopmpc.files.atomic_write`): a crash or a full disk
+        mid-write never leaves a broken file or a stray temporary one."""
+        with atomic_write(path) as fh:
             np.savez_compressed(fh, meta=np.array(json.dumps(self.meta, default=_jsonable)), **self.arrays)
-        os.replace(tmp, path)
-        return path
+        return Path(path)
+
+
+class ResultError(ValueError):
+    """A result file cannot be read (damaged, or not a result); the message names the file."""
 
 
 def _jsonable(value: Any) -> Any:
@@ -102,17 +102,27 @@ def load_result(path: str | Path) -> Result:
         path = path / "result.npz"
     if not path.exists():
         raise FileNotFoundError(f"no result at {path}: give a run folder or its result.npz")
-    with np.load(path, allow_pickle=False) as data:
-        missing = [k for k in (*ARRAYS, "meta") if k not in data]
-        if missing:
-            raise ValueError(f"{path} is not a coopmpc result: missing {missing}")
-        arrays = {k: data[k] for k in ARRAYS}
-        meta = json.loads(str(data["meta"]))
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [k for k in (*ARRAYS, "meta") if k not in data]
+            if missing:
+                raise ResultError(f"{path} is not a coopmpc result: missing {missing}")
+            arrays = {k: data[k] for k in ARRAYS}
+            meta = json.loads(str(data["meta"]))
+    except ResultError:
+        raise
+    except Exception as e:  # noqa: BLE001 - any damage (truncated, empty, corrupted) is one message
+        raise ResultError(
+            f"{path} is damaged or not a result file ({type(e).__name__}: {str(e)[:120]}); run again "
+            "to write it anew"
+        ) from None
     K, S = len(arrays["t"]), len(arrays["t_sample"])
     for k in PER_POINT:
         if len(arrays[k]) != K:
-            raise ValueError(f"{path}: {k} has {len(arrays[k])} rows, t has {K}")
+            raise ResultError(f"{path}: {k} has {len(arrays[k])} rows, t has {K}: the file is inconsistent")
     for k in PER_SAMPLE:
         if len(arrays[k]) != S:
-            raise ValueError(f"{path}: {k} has {len(arrays[k])} rows, t_sample has {S}")
+            raise ResultError(
+                f"{path}: {k} has {len(arrays[k])} rows, t_sample has {S}: the file is inconsistent"
+            )
     return Result(arrays, meta)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import signal
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -228,6 +229,17 @@ class _Recorder:
         return Result(arrays, meta)
 
 
+def _checkpoint(rec: _Recorder, path: Path, wall0: float, failed_before: bool) -> bool:
+    """Save a checkpoint; a failure (a full disk) is warned about once and the loop goes on."""
+    try:
+        rec.result(False, "running", time.perf_counter() - wall0).save(path)
+    except OSError as e:
+        if not failed_before:
+            warnings.warn(f"checkpoint not written, the run goes on: {e}", RuntimeWarning, stacklevel=3)
+        return True
+    return False
+
+
 def _solver_options_json(options: dict[str, Any]) -> dict[str, Any]:
     return {
         k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v)) for k, v in options.items()
@@ -303,6 +315,7 @@ def run_closed_loop(
     rec.x.append(x)
     out_path = Path(out_dir) / "result.npz" if out_dir is not None else None
     status, complete = "running", False
+    checkpoint_failed = False
     previous_handler = None
     if threading.current_thread() is threading.main_thread():
         previous_handler = signal.signal(signal.SIGTERM, _raise_interrupt)
@@ -321,7 +334,7 @@ def run_closed_loop(
                 err = float(np.linalg.norm(x[: system.m] - ocp.x_des[: system.m]))
                 progress(Progress(k + 1, steps, t + h, info, err, controller))
             if out_path is not None and checkpoint_every and (k + 1) % checkpoint_every == 0:
-                rec.result(False, "running", time.perf_counter() - wall0).save(out_path)
+                checkpoint_failed = _checkpoint(rec, out_path, wall0, checkpoint_failed)
         status, complete = "complete", True
     except KeyboardInterrupt:
         status = "interrupted"
