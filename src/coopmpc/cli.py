@@ -1,13 +1,16 @@
 """The ``coopmpc`` command: run, list, show, plot and check scenarios.
 
 Exit codes: 0 success; 1 the run finished but a constraint was violated, a
-fallback happened, or it did not converge (or it was incomplete); 2 bad input.
+fallback happened, or it did not converge (or it was incomplete), or the machine
+failed (a full disk); 2 bad input; 130 / 143 stopped by Ctrl-C (SIGINT) / SIGTERM,
+the result of the samples done written whole.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -72,9 +75,16 @@ def _cmd_run(args: argparse.Namespace) -> int:
     )
     metrics = compute_metrics(result)
     write_text_atomic(out / "metrics.json", json.dumps(metrics.as_dict(), indent=2))
-    if not args.no_plots:
+    stopped = result.meta.get("signal")
+    if not args.no_plots and not stopped:
         plot_result(result, out)
     print(format_metrics(metrics))
+    if stopped:
+        print(
+            f"{stopped}: stopped after {len(result.t_sample)} samples; the result holds them "
+            f"({out / 'result.npz'}); 'coopmpc plot {out}' draws it"
+        )
+        return 128 + getattr(signal, stopped)
     print(f"result: {out / 'result.npz'}" + ("" if args.no_plots else f"; plots: {out}/*.png"))
     return 0 if metrics.ok else 1
 
@@ -167,10 +177,15 @@ def main(argv: list[str] | None = None) -> int:
     bench.add_arguments(p)
     p.set_defaults(func=bench.run_from_args)
     args = parser.parse_args(argv)
+    from coopmpc.interrupts import Interrupted, interruptible
     from coopmpc.scenario import ScenarioError
 
     try:
-        return args.func(args)
+        with interruptible():
+            return args.func(args)
+    except Interrupted as e:
+        print(f"\n{e.name}: stopped before any sample was computed; nothing to keep", file=sys.stderr)
+        return e.exit_code
     except ScenarioError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -86,7 +86,7 @@ from typing import Literal
 
 import casadi as ca
 
-from coopmpc.files import write_text_atomic
+from coopmpc.files import PENDING, write_text_atomic
 
 __all__ = [
     "DEFAULT_FLAGS",
@@ -283,6 +283,7 @@ def _compile(
         return CompileResult(fn, "fallback", None, digest)
     c_file = library.with_suffix(".c")
     tmp_lib = folder / f".{library.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
+    PENDING.add(str(tmp_lib))
     try:
         folder.mkdir(parents=True, exist_ok=True)
         write_text_atomic(c_file, source)  # kept next to the library for inspection and debugging
@@ -309,6 +310,7 @@ def _compile(
         return CompileResult(fn, "fallback", None, digest)
     finally:
         tmp_lib.unlink(missing_ok=True)
+        PENDING.discard(str(tmp_lib))
 
     try:
         compiled = ca.external(name, str(library))

@@ -9,6 +9,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO
 
+#: Temporary files being written now (removed by a second Ctrl-C before it exits the process).
+PENDING: set[str] = set()
+
 
 def umask() -> int:
     """The process's file-creation mask."""
@@ -28,9 +31,12 @@ def atomic_write(path: str | Path) -> Iterator[IO[bytes]]:
     """
     path = Path(path)
     tmp: str | None = None
+    written: str | None = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        PENDING.add(tmp)
+        written = tmp
         with os.fdopen(fd, "wb") as fh:
             yield fh
         os.chmod(tmp, 0o666 & ~umask())
@@ -41,6 +47,7 @@ def atomic_write(path: str | Path) -> Iterator[IO[bytes]]:
     finally:
         if tmp is not None:
             Path(tmp).unlink(missing_ok=True)
+        PENDING.discard(written)
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:

@@ -13,8 +13,6 @@ result of the steps done, marked incomplete.
 
 from __future__ import annotations
 
-import signal
-import threading
 import time
 import warnings
 from collections.abc import Callable
@@ -25,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from coopmpc import __version__
+from coopmpc import __version__, interrupts
 from coopmpc.constraints import collision_pairs, input_constraints, obstacle_env, pair_name
 from coopmpc.controller import Controller, StepInfo
 from coopmpc.ocp import OptimalControlProblem
@@ -246,10 +244,6 @@ def _solver_options_json(options: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _raise_interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
 def run_closed_loop(
     problem: Problem,
     solver: str | None = None,
@@ -262,8 +256,24 @@ def run_closed_loop(
     """Run the closed loop of a built problem; write ``out_dir/result.npz`` if out_dir is given.
 
     Never raises for a failed solve (the controller falls back) or an interruption
-    (Ctrl-C): the result then holds the steps done and ``meta['complete']`` is False.
+    (Ctrl-C, SIGTERM) of the loop: the result then holds the samples done,
+    ``meta['complete']`` is False, ``meta['status']`` says why and ``meta['signal']`` names
+    the signal. A signal during the build (before any sample) raises
+    :class:`coopmpc.interrupts.Interrupted`: nothing was computed to keep.
     """
+    with interrupts.interruptible():  # Ctrl-C and SIGTERM stop the build and the loop alike
+        return _run(problem, solver, duration, out_dir, progress, solver_options, checkpoint_every)
+
+
+def _run(
+    problem: Problem,
+    solver: str | None,
+    duration: float | None,
+    out_dir: str | Path | None,
+    progress: Callable[[Progress], None] | None,
+    solver_options: dict[str, Any] | None,
+    checkpoint_every: int,
+) -> Result:
     wall0 = time.perf_counter()
     system, h = problem.system, problem.config.h
     solver = solver or problem.solver
@@ -316,34 +326,34 @@ def run_closed_loop(
     out_path = Path(out_dir) / "result.npz" if out_dir is not None else None
     status, complete = "running", False
     checkpoint_failed = False
-    previous_handler = None
-    if threading.current_thread() is threading.main_thread():
-        previous_handler = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         for k in range(steps):
             t = k * h
             if world.moving:  # what the robots perceive of the obstacles now
                 controller.set_obstacles(centers=world.centers(t))
             info = controller.step(x)
+            interrupts.check()  # a solver may have swallowed the signal
             rec.sample(t, x, info)
             ts, xs = plant.step(x, info.u, t, h)
             rec.t.extend(ts)
             rec.x.extend(xs)
             x = xs[-1]
+            interrupts.check()
             if progress is not None:
                 err = float(np.linalg.norm(x[: system.m] - ocp.x_des[: system.m]))
                 progress(Progress(k + 1, steps, t + h, info, err, controller))
             if out_path is not None and checkpoint_every and (k + 1) % checkpoint_every == 0:
                 checkpoint_failed = _checkpoint(rec, out_path, wall0, checkpoint_failed)
         status, complete = "complete", True
+    except interrupts.Interrupted as e:
+        status = "interrupted"
+        meta["signal"] = e.name
     except KeyboardInterrupt:
         status = "interrupted"
     except Exception as e:  # noqa: BLE001 - any failure must still leave a result
         status = f"failed: {type(e).__name__}: {e}"
-    finally:
-        if previous_handler is not None:
-            signal.signal(signal.SIGTERM, previous_handler)
-    result = rec.result(complete, status, time.perf_counter() - wall0)
-    if out_path is not None:
-        result.save(out_path)
+    with interrupts.deferred():  # written whole, even when a signal arrives now
+        result = rec.result(complete, status, time.perf_counter() - wall0)
+        if out_path is not None:
+            result.save(out_path)
     return result

@@ -90,20 +90,24 @@ def validate_options(name: str, options: dict[str, Any]) -> BackendOptions:
     try:
         return model.model_validate(options)
     except ValidationError as e:
-        lines = []
+        lines, unknown = [], {}
         for err in e.errors():
             key = ".".join(str(p) for p in err["loc"])
-            if err["type"] == "extra_forbidden":
-                fields = list(model.model_fields)
-                if len(err["loc"]) > 1:  # a nested model (hpipm.x): its own fields
-                    sub = model.model_fields.get(str(err["loc"][0]))
-                    annotation = getattr(sub, "annotation", None)
-                    fields = list(getattr(annotation, "model_fields", {}))
-                close = difflib.get_close_matches(str(err["loc"][-1]), fields, n=1)
-                hint = f"; did you mean '{close[0]}'?" if close else f"; {name} options are {fields}"
-                lines.append(f"{key}: not an option of {name}{hint}")
-            else:
+            if err["type"] != "extra_forbidden":
                 lines.append(f"{key}: {err['msg']}")
+                continue
+            fields = list(model.model_fields)
+            if len(err["loc"]) > 1:  # a nested model (hpipm.x): its own fields
+                sub = model.model_fields.get(str(err["loc"][0]))
+                fields = list(getattr(getattr(sub, "annotation", None), "model_fields", {}))
+            close = difflib.get_close_matches(str(err["loc"][-1]), fields, n=1)
+            if close:
+                lines.append(f"{key}: not an option of {name}; did you mean '{close[0]}'?")
+            else:
+                unknown.setdefault(tuple(fields), []).append(key)
+        for fields, keys in unknown.items():
+            what = "not an option" if len(keys) == 1 else "not options"
+            lines.append(f"{', '.join(keys)}: {what} of {name} (its options: {', '.join(fields)})")
         raise SolverOptionsError(f"{name} solver options: " + "; ".join(lines)) from None
 
 
