@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from coopmpc import interrupts
 from coopmpc.constraints import (
     ConstraintSet,
     Limits,
@@ -289,6 +290,7 @@ def build(scenario: Scenario) -> Problem:
         data=data,
     )
     check_physics(problem)
+    interrupts.check()  # a signal CasADi swallowed in its symbolic work stops the build here
     return problem
 
 

@@ -515,6 +515,7 @@ def _first_model(annotation: Any) -> type[BaseModel] | None:
 
 def _format_validation(e: ValidationError, source: str) -> str:
     lines = [f"scenario {source} is invalid:"]
+    unknown: dict[tuple[str, ...], list[str]] = {}  # fields of a model -> unknown names, no close match
     for err in e.errors():
         loc = ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in err["loc"]).replace(".[", "[")
         msg = err["msg"].removeprefix("Value error, ")
@@ -522,12 +523,16 @@ def _format_validation(e: ValidationError, source: str) -> str:
             parent = _model_at(err["loc"][:-1])
             fields = list(parent.model_fields) if parent else []
             close = difflib.get_close_matches(str(err["loc"][-1]), fields, n=1)
-            msg = "not a field" + (
-                f"; did you mean '{close[0]}'?" if close else f"; the fields here are {fields}"
-            )
+            if not close:
+                unknown.setdefault(tuple(fields), []).append(loc)
+                continue
+            msg = f"not a field; did you mean '{close[0]}'?"
         elif err["type"] == "finite_number":
             msg = "must be a finite number (not NaN or infinity)"
         lines.append(f"  {loc}: {msg}" if loc else f"  {msg}")
+    for fields, locs in unknown.items():
+        names = ", ".join(locs[:5]) + (f" and {len(locs) - 5} more" if len(locs) > 5 else "")
+        lines.append(f"  {names}: not fields here (the fields are {', '.join(fields)})")
     return "\n".join(lines)
 
 
@@ -642,7 +647,9 @@ def _scan_yaml(text: str, source: str) -> None:
             else:
                 total += 1
             if total > MAX_VALUES:
-                fail(path, f"the file holds more than {MAX_VALUES} values (aliases expanded)")
+                fail(
+                    "", f"the file holds more than {MAX_VALUES} values, aliases expanded (reached at {path})"
+                )
             if isinstance(event, yaml.CollectionStartEvent):
                 if len(stack) >= MAX_DEPTH:
                     fail(path, f"nested more than {MAX_DEPTH} levels deep")
@@ -660,7 +667,7 @@ def _scan_yaml(text: str, source: str) -> None:
                     }
                 )
                 continue
-            if event.anchor:
+            if isinstance(event, yaml.ScalarEvent) and event.anchor:  # an alias's anchor is its target
                 anchors[event.anchor] = 1
             done()
         elif isinstance(event, yaml.CollectionEndEvent):

@@ -285,6 +285,7 @@ def _run(
         solver, ocp, {**problem.solver_options, **(solver_options or {})}, problem.time_limit
     )
     controller = Controller(ocp, backend)
+    interrupts.check()  # a signal CasADi swallowed while building (an nlpsol's set-up) stops here
     plant = Plant(system, theta=problem.situation.theta)
     s = problem.situation
     world = World(s.obstacle_center.copy(), s.obstacle_velocity.copy(), s.obstacle_shape.copy())
