@@ -72,3 +72,15 @@ def test_run_rejects_a_misspelt_option_before_running(tmp_path, capsys):
     assert main([*args, "--option", "max_correction=1"]) == 2
     assert "did you mean 'max_corrections'" in capsys.readouterr().err
     assert not (tmp_path / "result.npz").exists()
+
+
+def test_the_files_solver_options_stay_with_its_solver(tmp_path):
+    """tiago-3-table's file sets IPOPT options; a run with --solver rti must not be handed them."""
+    from coopmpc import load_scenario
+
+    data = load_scenario("paper-2").with_changes({"controller.solver_options": {"ipopt.tol": 1e-6}})
+    path = tmp_path / "p2.yaml"
+    path.write_text(yaml.safe_dump(data.model_dump(mode="json")))
+    args = ["run", str(path), "--solver", "rti", "--duration", "0.1", "--out", str(tmp_path / "r"), "--quiet"]
+    assert main([*args, "--no-plots"]) == 1  # ran (0.1 s does not converge), not rejected (2)
+    assert "ipopt.tol" not in load_result(tmp_path / "r").meta["solver_options"]

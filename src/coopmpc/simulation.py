@@ -281,9 +281,9 @@ def _run(
     if duration <= 0:
         raise ValueError(f"duration must be positive, got {duration}")
     ocp = problem.ocp()
-    backend = make_backend(
-        solver, ocp, {**problem.solver_options, **(solver_options or {})}, problem.time_limit
-    )
+    # the scenario's options are its own solver's; another back-end takes only those given here
+    base_options = problem.solver_options if solver == problem.solver else {}
+    backend = make_backend(solver, ocp, {**base_options, **(solver_options or {})}, problem.time_limit)
     controller = Controller(ocp, backend)
     interrupts.check()  # a signal CasADi swallowed while building (an nlpsol's set-up) stops here
     plant = Plant(system, theta=problem.situation.theta)
