@@ -8,6 +8,7 @@ divided by the back-end's, on the same scenario).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 from importlib import resources
@@ -24,6 +25,7 @@ from coopmpc.solvers import compile_by_default
 COLUMNS = (
     ("scenario", "{}"),
     ("collision", "{}"),
+    ("situation", "{}"),
     ("solver", "{}"),
     ("median ms", "{:.1f}"),
     ("p95 ms", "{:.1f}"),
@@ -45,40 +47,46 @@ def run_benchmark(
     duration: float | None = None,
     out_dir: Path | None = None,
     collisions: list[str] | None = None,
+    parametric: list[bool] | None = None,
 ) -> list[dict]:
-    """Run every (scenario, collision formulation, solver); one row of measurements each.
+    """Run every (scenario, collision formulation, situation, solver); one row of measurements each.
 
     ``collisions`` (``exact``, ``conservative``) overrides the scenarios' own
-    ``controller.collision``; ``None`` keeps it.
+    ``controller.collision``, ``parametric`` (True: the situation as runtime parameters,
+    False: compiled in as constants) their ``controller.parametric``; ``None`` keeps them.
     """
     rows = []
     for name in scenarios:
         loaded = load_scenario(name)
-        variants = (
-            [loaded]
-            if not collisions
-            else [loaded.with_changes({"controller.collision": c}) for c in collisions]
-        )
-        for sc in variants:
-            collision = sc.controller.collision
+        for collision, param in itertools.product(collisions or [None], parametric or [None]):
+            changes = {"controller.collision": collision, "controller.parametric": param}
+            sc = loaded.with_changes({k: v for k, v in changes.items() if v is not None})
             problem = build(sc)  # once, shared by the back-ends
+            situation = "parameters" if sc.controller.parametric else "constants"
             for solver in solvers:
-                out = out_dir / f"{name}-{collision}-{solver}" if out_dir else None
-                rows.append(_measure(problem, name, collision, solver, duration, out))
+                label = f"{name}-{sc.controller.collision}-{situation}-{solver}"
+                out = out_dir / label if out_dir else None
+                rows.append(
+                    _measure(problem, name, sc.controller.collision, situation, solver, duration, out)
+                )
     for row in rows:
         ref = [
             r
             for r in rows
-            if r["scenario"] == row["scenario"]
-            and r["collision"] == row["collision"]
-            and r["solver"] == "ipopt"
+            if all(r[k] == row[k] for k in ("scenario", "collision", "situation")) and r["solver"] == "ipopt"
         ]
         row["speed-up"] = f"{ref[0]['median ms'] / row['median ms']:.1f}x" if ref else "-"
     return rows
 
 
 def _measure(
-    problem: Problem, name: str, collision: str, solver: str, duration: float | None, out: Path | None
+    problem: Problem,
+    name: str,
+    collision: str,
+    situation: str,
+    solver: str,
+    duration: float | None,
+    out: Path | None,
 ) -> dict:
     """One closed loop and its row of the table."""
     result = simulate(problem, solver=solver, duration=duration, out_dir=out)
@@ -88,6 +96,7 @@ def _measure(
     return {
         "scenario": name,
         "collision": collision,
+        "situation": situation,
         "solver": solver,
         "median ms": 1e3 * m.solve_time_median,
         "p95 ms": 1e3 * m.solve_time_p95,
@@ -123,6 +132,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=["exact", "conservative"],
         help="collision formulations to compare (default: each scenario's own)",
     )
+    parser.add_argument(
+        "--situation",
+        dest="parametric",
+        nargs="+",
+        choices=["parameters", "constants"],
+        help="the situation as runtime parameters or compiled in as constants (default: the scenario's)",
+    )
     parser.add_argument("--duration", type=float, help="simulated time [s] (default: each scenario's)")
     parser.add_argument("--out", type=Path, help="keep each run's result in this folder")
     parser.add_argument("--json", type=Path, help="also write the rows as JSON")
@@ -147,7 +163,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         if args.json:
             args.json.write_text(json.dumps(rows, indent=2))
         return 0
-    rows = run_benchmark(args.scenarios, args.solvers, args.duration, args.out, args.collision)
+    parametric = None if args.parametric is None else [v == "parameters" for v in args.parametric]
+    rows = run_benchmark(args.scenarios, args.solvers, args.duration, args.out, args.collision, parametric)
     print(format_table(rows))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))

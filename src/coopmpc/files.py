@@ -34,7 +34,8 @@ def atomic_write(path: str | Path) -> Iterator[IO[bytes]]:
     written: str | None = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        _remove_stale(path)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp")
         PENDING.add(tmp)
         written = tmp
         with os.fdopen(fd, "wb") as fh:
@@ -48,6 +49,25 @@ def atomic_write(path: str | Path) -> Iterator[IO[bytes]]:
         if tmp is not None:
             Path(tmp).unlink(missing_ok=True)
         PENDING.discard(written)
+
+
+def _remove_stale(path: Path) -> None:
+    """Remove the temporary files of ``path`` left by writers that no longer run (killed by
+    SIGKILL mid-write, which no handler sees); those of live processes are kept."""
+    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
+        pid = tmp.name[len(path.name) + 2 :].split(".")[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            tmp.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
