@@ -60,7 +60,9 @@ class Problem:
 
     def ocp(self) -> OptimalControlProblem:
         """A new optimal control problem of this problem (its own copy of the situation)."""
-        return OptimalControlProblem(self.system, self.config, self.situation, self.obstacle_names)
+        return OptimalControlProblem(
+            self.system, self.config, self.situation, self.obstacle_names, self.state_set
+        )
 
     @cached_property
     def state_set(self) -> ConstraintSet:

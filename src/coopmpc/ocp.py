@@ -276,7 +276,8 @@ class OptimalControlProblem:
     """The NLP of one NMPC step, built once: ``min_w J(w; p)  s.t.  lbg <= g(w; p) <= ubg``.
 
     Built from a :class:`~coopmpc.system.System`, an :class:`OcpConfig` (the structure)
-    and a :class:`Situation` (the numbers, see :meth:`set_situation`). Attributes: ``nlp``
+    and a :class:`Situation` (the numbers, see :meth:`set_situation`); ``state_set`` may
+    pass the state constraints already built for that system and situation. Attributes: ``nlp``
     (dict for ``nlpsol``, SX), ``lbw, ubw, lbg, ubg`` (the current bounds), ``layout``,
     ``params`` (:class:`ParameterLayout`), ``F`` (the RK4 step ``(x, u, theta)``),
     ``equality`` (per constraint), ``ng_stage`` (stage-wise constraint counts, see
@@ -285,7 +286,12 @@ class OptimalControlProblem:
     """
 
     def __init__(
-        self, system: System, config: OcpConfig, situation: Situation, obstacle_names: list[str]
+        self,
+        system: System,
+        config: OcpConfig,
+        situation: Situation,
+        obstacle_names: list[str],
+        state_set: ConstraintSet | None = None,
     ) -> None:
         self.system, self.config = system, config
         self.obstacle_names = list(obstacle_names)
@@ -295,7 +301,7 @@ class OptimalControlProblem:
         self.params = ParameterLayout(nx, nu, len(obstacle_names))
         self.F = rk4_step(system.f_param, self.h, config.rk_substeps)
         env0 = obstacle_env(situation.obstacle_center, situation.obstacle_shape)
-        self.state_set: ConstraintSet = state_constraints(
+        self.state_set: ConstraintSet = state_set or state_constraints(
             system, self.obstacle_names, situation.limits, config.collision, env0
         )
         _, _, self.torque_set = input_constraints(system, situation.limits, config.input_set)
