@@ -268,8 +268,12 @@ def _compile(
             except RuntimeError:
                 damage = "it does not load"
         # rebuilt below (os.replace swaps it atomically; a concurrent reader keeps its mapping)
-        warnings.warn(
-            f"cached library {library} is unusable ({damage}): rebuilding it", CacheWarning, stacklevel=3
+        # one line, no source line after it (the file name has no source to show)
+        warnings.warn_explicit(
+            f"cached library {library.name} is unusable ({damage}): rebuilding it",
+            CacheWarning,
+            "coopmpc-cache",
+            0,
         )
 
     megabytes = len(source) / 1e6
