@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import yaml
 
 from coopmpc.cli import main
@@ -35,8 +36,31 @@ def test_run_writes_result_metrics_and_plots_and_fails_when_not_converged(tmp_pa
 
 def test_plot_command(tmp_path, capsys):
     main(["run", "paper-1", "--duration", "0.1", "--out", str(tmp_path), "--quiet", "--no-plots"])
+    (tmp_path / "metrics.json").unlink()
     assert main(["plot", str(tmp_path)]) == 0
-    assert (tmp_path / "object_errors.png").exists()
+    assert (tmp_path / "object_errors.png").exists() and (tmp_path / "metrics.json").exists()
+    assert "verdict" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("damage", ["empty", "truncated", "garbage"])
+def test_plot_rejects_a_damaged_result_in_one_line(tmp_path, capsys, damage):
+    main(["run", "paper-1", "--duration", "0.1", "--out", str(tmp_path), "--quiet", "--no-plots"])
+    path = tmp_path / "result.npz"
+    data = path.read_bytes()
+    path.write_bytes(
+        {"empty": b"", "truncated": data[: len(data) // 2], "garbage": b"PK\x03\x04" + bytes(500)}[damage]
+    )
+    capsys.readouterr()
+    assert main(["plot", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "result.npz is damaged" in err
+
+
+def test_an_unwritable_output_folder_is_refused_before_the_run(tmp_path, capsys):
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")
+    assert main(["run", "paper-1", "--out", str(blocked / "run"), "--quiet"]) == 2
+    assert "cannot be written" in capsys.readouterr().err
 
 
 def test_run_takes_solver_options_and_rejects_a_malformed_one(tmp_path, capsys):

@@ -55,7 +55,7 @@ def test_a_signal_during_the_loop_stops_it_with_a_whole_result(tmp_path, sig, co
     assert not result.complete and result.meta["status"] == "interrupted"
     assert result.meta["signal"] == signal.Signals(sig).name
     assert len(result.t) == 1 + 10 * len(result.t_sample) >= 1 + 10 * 40
-    assert "stopped after" in out
+    assert "stopped after" in out and not (tmp_path / "metrics.json").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 

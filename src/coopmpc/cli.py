@@ -46,9 +46,8 @@ def _check_writable(folder: Path) -> None:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from coopmpc import build, progress_printer, simulate
-    from coopmpc.analysis.metrics import compute_metrics, format_metrics
+    from coopmpc.analysis.metrics import format_metrics
     from coopmpc.analysis.plots import plot_result
-    from coopmpc.files import write_text_atomic
     from coopmpc.scenario import load_scenario
     from coopmpc.solvers import validate_options
 
@@ -73,20 +72,29 @@ def _cmd_run(args: argparse.Namespace) -> int:
         progress=None if args.quiet else progress_printer(),
         solver_options=options,
     )
-    metrics = compute_metrics(result)
-    write_text_atomic(out / "metrics.json", json.dumps(metrics.as_dict(), indent=2))
     stopped = result.meta.get("signal")
-    if not args.no_plots and not stopped:
-        plot_result(result, out)
-    print(format_metrics(metrics))
-    if stopped:
+    if stopped:  # out at once: the audit and the plots can wait for 'coopmpc plot'
         print(
             f"{stopped}: stopped after {len(result.t_sample)} samples; the result holds them "
-            f"({out / 'result.npz'}); 'coopmpc plot {out}' draws it"
+            f"({out / 'result.npz'}); 'coopmpc plot {out}' audits and draws it"
         )
         return 128 + getattr(signal, stopped)
+    metrics = _write_metrics(result, out)
+    if not args.no_plots:
+        plot_result(result, out)
+    print(format_metrics(metrics))
     print(f"result: {out / 'result.npz'}" + ("" if args.no_plots else f"; plots: {out}/*.png"))
     return 0 if metrics.ok else 1
+
+
+def _write_metrics(result, out: Path):
+    """Audit a result and write its metrics.json into out."""
+    from coopmpc.analysis.metrics import compute_metrics
+    from coopmpc.files import write_text_atomic
+
+    metrics = compute_metrics(result)
+    write_text_atomic(out / "metrics.json", json.dumps(metrics.as_dict(), indent=2))
+    return metrics
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
@@ -115,13 +123,16 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
+    from coopmpc.analysis.metrics import format_metrics
     from coopmpc.analysis.plots import plot_result
     from coopmpc.result import load_result
 
     result = load_result(args.dir)
     out = Path(args.out or (args.dir if Path(args.dir).is_dir() else Path(args.dir).parent))
+    metrics = _write_metrics(result, out)
     for p in plot_result(result, out):
         print(p)
+    print(format_metrics(metrics))
     return 0
 
 
@@ -164,7 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("show", help="print a built-in scenario's YAML (to start a file of your own)")
     p.add_argument("name")
     p.set_defaults(func=_cmd_show)
-    p = sub.add_parser("plot", help="plot a result (run folder or result.npz)")
+    p = sub.add_parser(
+        "plot", help="audit and plot a result (run folder or result.npz): metrics.json and PNGs"
+    )
     p.add_argument("dir")
     p.add_argument("--out", help="folder for the PNG files (default: next to the result)")
     p.set_defaults(func=_cmd_plot)
