@@ -214,9 +214,8 @@ def test_no_warning_when_compiled(tmp_path: Path) -> None:
         compile_function(make_function(name="quiet"), cache_dir=tmp_path)
 
 
-def _in_child(cache: Path, body: str) -> subprocess.CompletedProcess:
-    """Run ``body`` in a new Python process with this folder's test helpers importable: a library
-    damaged under a process that has it mapped would crash that process, not the test session."""
+def _child_command(cache: Path, body: str) -> tuple[list[str], dict[str, str]]:
+    """A new Python process running ``body`` with this folder's test helpers importable."""
     script = (
         "import sys, warnings; sys.path.insert(0, sys.argv[2])\n"
         "import numpy as np\n"
@@ -224,10 +223,14 @@ def _in_child(cache: Path, body: str) -> subprocess.CompletedProcess:
         "from coopmpc.codegen import CacheWarning, compile_function_info\n" + body
     )
     env = {k: v for k, v in os.environ.items() if k != "COOPMPC_CACHE"}
-    return subprocess.run(
-        [sys.executable, "-c", script, str(cache), str(Path(__file__).parent)],
-        capture_output=True, text=True, env=env, timeout=120,
-    )  # fmt: skip
+    return [sys.executable, "-c", script, str(cache), str(Path(__file__).parent)], env
+
+
+def _in_child(cache: Path, body: str) -> subprocess.CompletedProcess:
+    """Run ``body`` in a child process: a library damaged under a process that has it mapped would
+    crash that process, not the test session."""
+    cmd, env = _child_command(cache, body)
+    return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
 
 
 @needs_compiler
@@ -260,3 +263,25 @@ def test_a_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path: Path, damage:
     assert out.returncode == 0, out.stderr[-1000:]
     assert out.stdout.split() == ["compiled", "True", "1", "hit"]
     assert not list(tmp_path.glob(".*tmp"))
+
+
+@needs_compiler
+def test_concurrent_processes_share_one_cache_entry(tmp_path: Path) -> None:
+    """Two processes compiling the same function into one cache at the same time (parallel runs,
+    a campaign's workers): both load a working library, one entry results, its record matches."""
+    cmd, env = _child_command(
+        tmp_path,
+        "r = compile_function_info(make_function(), cache_dir=sys.argv[1])\n"
+        "expected = np.array(make_function()(X0, P0)[0])\n"
+        "print(r.status, np.allclose(np.array(r.function(X0, P0)[0]), expected))\n",
+    )
+    procs = [
+        subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        for _ in range(2)
+    ]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-500:] for o in outs]
+    assert all(o[0].split()[1] == "True" for o in outs)
+    libraries = list(tmp_path.glob("g-*.so"))
+    assert len(libraries) == 1 and not list(tmp_path.glob(".*tmp"))
+    assert codegen._damage(libraries[0]) is None
