@@ -252,7 +252,7 @@ def test_parameters_round_trip_through_the_symbols():
     theta = obj.parameters()
     eta, omega = ca.SX.sym("eta", 3), ca.SX.sym("omega", 3)
     f = ca.Function("M", [eta, omega], [object_dynamics(obj, eta, omega)[0]])
-    theta_sym = ca.SX.sym("theta", 10)
+    theta_sym = ca.SX.sym("theta", 16)
     g = ca.Function("Ms", [theta_sym, eta, omega], [object_dynamics(obj.symbolic(theta_sym), eta, omega)[0]])
     e, w = np.array([0.3, -0.4, 1.1]), np.array([0.2, 0.1, -0.3])
     np.testing.assert_allclose(np.array(g(theta, e, w)), np.array(f(e, w)), atol=1e-14)

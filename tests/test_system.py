@@ -411,19 +411,25 @@ def test_free_motion_keeps_the_grasp_rigid(scenario):
 
 
 def test_an_offset_load_keeps_the_energy_balance(scenario, rng):
-    """f_param with another mass and the centre of mass off the object frame: dE/dt = (G v_O)^T u."""
+    """f_param with another mass, the centre of mass off the object frame and an external wrench
+    w on the object: dE/dt = (G v_O)^T u + v_O^T w."""
     sy = scenario.system
     x, u, theta = sy.x_sym, sy.u_sym, sy.theta_sym
     m = sy.m
     _, _, _, G, _ = sy.coupled_param(x, theta)
+    v6 = ca.DM(sy.S.T) @ x[m : 2 * m]
     fn = ca.Function(
         "balance",
         [x, u, theta],
-        [ca.jtimes(sy.energy_param(x, theta), x, sy.f_param(x, u, theta)), (G @ x[m : 2 * m]).T @ u],
+        [
+            ca.jtimes(sy.energy_param(x, theta), x, sy.f_param(x, u, theta)),
+            (G @ x[m : 2 * m]).T @ u + ca.dot(v6, theta[10:16]),  # inputs' and the external wrench's power
+        ],
     )
     load = sy.theta_nominal.copy()
     load[0] *= 1.3
     load[1:4] = [0.0, 0.05, -0.03]
+    load[10:16] = [0.5, -0.3, 1.2, 0.1, 0.2, -0.1]  # a push on the object
     for x0 in states(scenario, rng, 3):
         us = rng.uniform(-10, 10, sy.nu)
         dE, power = (float(np.array(v).item()) for v in fn(x0, us, load))

@@ -30,6 +30,7 @@ from coopmpc.object import Body, RigidObject
 from coopmpc.ocp import OcpConfig, OptimalControlProblem, Situation
 from coopmpc.robots import Chain, Joint, Link, UrdfError, base_joints, resolve_urdf, urdf_joints, urdf_links
 from coopmpc.scenario import AgentSpec, Scenario, ScenarioError, Vec3, spd_matrix
+from coopmpc.simulation import PlantModel
 from coopmpc.solvers import SolverOptionsError, validate_options
 from coopmpc.system import Agent, Grasp, System
 
@@ -57,6 +58,7 @@ class Problem:
     solver_options: dict[str, Any]
     time_limit: float | None
     data: dict[str, Any] = field(repr=False)
+    plant: PlantModel = field(default_factory=PlantModel)
 
     def ocp(self) -> OptimalControlProblem:
         """A new optimal control problem of this problem (its own copy of the situation)."""
@@ -290,10 +292,44 @@ def build(scenario: Scenario) -> Problem:
         solver_options=dict(ctrl.solver_options),
         time_limit=ctrl.time_limit,
         data=data,
+        plant=plant_model(scenario, system),
     )
     check_physics(problem)
     interrupts.check()  # a signal CasADi swallowed in its symbolic work stops the build here
     return problem
+
+
+def plant_model(scenario: Scenario, system: System) -> PlantModel:
+    """How the scenario's plant differs from the model (its ``plant`` section)."""
+    spec = scenario.plant
+    o = spec.object
+    theta = None
+    if (o.mass, o.inertia, o.com) != (None, None, None):
+        obj = scenario.object
+        true = RigidObject(
+            o.mass if o.mass is not None else obj.mass,
+            tuple(map(tuple, spd_matrix(o.inertia if o.inertia is not None else obj.inertia, "inertia"))),
+            system.object.body,
+            scenario.gravity,
+            o.com if o.com is not None else obj.com,
+        )
+        theta = true.parameters()
+    n = spec.measurement_noise
+    std = None
+    if (n.pose, n.velocity, n.joints) != (0.0, 0.0, 0.0):
+        m = system.m
+        std = np.concatenate([np.full(m, n.pose), np.full(m, n.velocity), np.full(system.nq, n.joints)])
+    d = spec.disturbance
+    return PlantModel(
+        theta=theta,
+        noise_std=std,
+        noise_seed=n.seed,
+        input_delay=spec.input_delay,
+        wrench=np.asarray(d.wrench, float),
+        disturbance_start=d.start,
+        disturbance_sigma=d.sigma,
+        disturbance_seed=d.seed,
+    )
 
 
 def check_physics(problem: Problem) -> None:

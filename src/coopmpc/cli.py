@@ -17,16 +17,19 @@ from pathlib import Path
 from coopmpc import __version__
 
 
-def _solver_options(pairs: list[str]) -> dict:
-    """``--option KEY=VALUE`` pairs as solver options, each value read as YAML (true, 1e-6, ...)."""
+def _pairs(pairs: list[str], flag: str, example: str) -> dict:
+    """``KEY=VALUE`` command-line pairs, each value read as YAML (true, 1e-6, [1, 2], ...)."""
     import yaml
 
     options = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key.strip():
-            raise ValueError(f"--option {pair!r}: expected KEY=VALUE, e.g. --option compile=true")
-        options[key.strip()] = yaml.safe_load(value)
+            raise ValueError(f"{flag} {pair!r}: expected KEY=VALUE, e.g. {flag} {example}")
+        try:
+            options[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError as e:
+            raise ValueError(f"{flag} {pair!r}: the value is not valid YAML ({e})") from None
     return options
 
 
@@ -52,7 +55,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from coopmpc.solvers import validate_options
 
     scenario = load_scenario(args.scenario)
-    options = _solver_options(args.option)
+    options = _pairs(args.option, "--option", "compile=true")
+    plant = _pairs(args.plant, "--plant", "object.mass=0.52")
+    if plant:
+        scenario = scenario.with_changes({f"plant.{k}": v for k, v in plant.items()})
     solver = args.solver or scenario.controller.solver
     own = scenario.controller.solver_options if solver == scenario.controller.solver else {}
     validate_options(solver, {**own, **options})
@@ -166,6 +172,14 @@ def main(argv: list[str] | None = None) -> int:
         metavar="KEY=VALUE",
         help="a solver option over the scenario's controller.solver_options (repeatable), "
         "e.g. --option compile=true",
+    )
+    p.add_argument(
+        "--plant",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="how the simulated plant differs from the model (repeatable; values as YAML), e.g. "
+        "--plant object.mass=0.52 --plant measurement_noise.pose=1e-3 --plant input_delay=1",
     )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

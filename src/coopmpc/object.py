@@ -9,9 +9,11 @@ may sit at ``com`` in the object frame (a load known only roughly): with
 ``r = R_O com`` the wrench about the frame origin is that of a body whose mass is
 off its reference point. With ``com = 0`` every expression reduces to the paper's.
 
-The inertial parameters (mass, centre of mass, inertia) may be numbers or CasADi
-symbols: the optimal control problem takes them as runtime parameters
-(:data:`OBJECT_PARAMETERS`), so an estimated load needs no new code.
+The inertial parameters (mass, centre of mass, inertia) and a constant external wrench
+on the object (force and moment about the object frame's origin, world axes: a push, a
+wind, an unmodelled load) may be numbers or CasADi symbols: the optimal control problem
+takes them as runtime parameters (:data:`OBJECT_PARAMETERS`), so an estimated load or
+disturbance needs no new code, and a plant can differ from the model in them.
 """
 
 from __future__ import annotations
@@ -25,8 +27,12 @@ import numpy as np
 from coopmpc.geometry import ellipsoid_in_frame, euler_rate_jacobian, euler_to_rotation, skew
 from coopmpc.robots import GRAVITY
 
-#: Layout of the object's inertial parameter vector theta (10 entries).
-OBJECT_PARAMETERS = ("mass", "com_x", "com_y", "com_z", "Ixx", "Iyy", "Izz", "Ixy", "Ixz", "Iyz")
+#: Layout of the object's parameter vector theta (16 entries): inertial parameters, then the
+#: external wrench on the object (world axes, moment about the object frame's origin).
+OBJECT_PARAMETERS = (
+    "mass", "com_x", "com_y", "com_z", "Ixx", "Iyy", "Izz", "Ixy", "Ixz", "Iyz",
+    "wrench_fx", "wrench_fy", "wrench_fz", "wrench_mx", "wrench_my", "wrench_mz",
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -40,9 +46,11 @@ class Body:
 
 @dataclass(frozen=True)
 class RigidObject:
-    """Mass, inertia about the centre of mass (object frame), bounding ellipsoid, centre of mass.
+    """Mass, inertia about the centre of mass (object frame), bounding ellipsoid, centre of mass,
+    and an external wrench on it (world axes, moment about the frame origin; default none).
 
-    ``mass``, ``inertia`` and ``com`` may be numbers or CasADi symbols (see :meth:`symbolic`).
+    ``mass``, ``inertia``, ``com`` and ``wrench`` may be numbers or CasADi symbols (see
+    :meth:`symbolic`).
     """
 
     mass: Any
@@ -50,17 +58,19 @@ class RigidObject:
     body: Body
     gravity: tuple[float, float, float] = tuple(GRAVITY)
     com: Any = (0.0, 0.0, 0.0)
+    wrench: Any = (0.0,) * 6
 
     def parameters(self) -> np.ndarray:
-        """theta = [mass, com, Ixx, Iyy, Izz, Ixy, Ixz, Iyz] of a numeric object."""
+        """theta = [mass, com, Ixx, Iyy, Izz, Ixy, Ixz, Iyz, wrench] of a numeric object."""
         I = np.asarray(self.inertia, float)
-        return np.array(
-            [self.mass, *np.ravel(self.com), I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]]
-        )
+        inertial = [self.mass, *np.ravel(self.com), I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]]
+        return np.array([*inertial, *np.ravel(self.wrench)], float)
 
     def symbolic(self, theta: ca.SX) -> RigidObject:
-        """The same object with its inertial parameters taken from the symbols theta (10)."""
-        return RigidObject(theta[0], inertia_matrix(theta[4:10]), self.body, self.gravity, theta[1:4])
+        """The same object with its parameters taken from the symbols theta (16)."""
+        return RigidObject(
+            theta[0], inertia_matrix(theta[4:10]), self.body, self.gravity, theta[1:4], theta[10:16]
+        )
 
 
 def inertia_matrix(entries: Any) -> Any:
@@ -84,7 +94,8 @@ def object_dynamics(obj: RigidObject, eta: ca.SX, omega: ca.SX) -> tuple[ca.SX, 
     With ``r = R com`` and ``I_c = R I R^T``:
     ``M_O = [[m I_3, -m S(r)], [m S(r), I_c - m S(r)^2]]``,
     ``C_O = [[0, -m S(r_dot)], [0, S(omega) I_c - m S(r) S(r_dot)]]`` (``r_dot = omega x r``),
-    ``g_O = [-m gravity; -m r x gravity]``; ``M_O_dot - 2 C_O`` is skew-symmetric.
+    ``g_O = [-m gravity; -m r x gravity] - wrench`` (the external wrench acts like a negative
+    weight); ``M_O_dot - 2 C_O`` is skew-symmetric.
     For ``com = 0`` these are the paper's ``diag(m I_3, R I R^T)``, ``diag(0, S(omega) R I R^T)``.
     """
     R = euler_to_rotation(eta)
@@ -98,7 +109,7 @@ def object_dynamics(obj: RigidObject, eta: ca.SX, omega: ca.SX) -> tuple[ca.SX, 
     C = ca.blockcat(
         [[ca.DM.zeros(3, 3), -m * S_rdot], [ca.DM.zeros(3, 3), skew(omega) @ I_world - m * S_r @ S_rdot]]
     )
-    g = ca.vertcat(-m * gravity, -m * ca.cross(r, gravity))
+    g = ca.vertcat(-m * gravity, -m * ca.cross(r, gravity)) - _matrix(obj.wrench)
     return M, C, g
 
 
@@ -108,7 +119,8 @@ def object_ellipsoid(obj: RigidObject, p: ca.SX, eta: ca.SX) -> tuple[ca.SX, ca.
 
 
 def object_energy(obj: RigidObject, p: ca.SX, eta: ca.SX, v: ca.SX) -> ca.SX:
-    """Kinetic plus potential energy of the object."""
+    """Kinetic plus potential energy of the object (the external wrench, not conservative,
+    is left out: its power v^T wrench adds to the input's)."""
     M, _, _ = object_dynamics(obj, eta, v[3:])
     c = p + euler_to_rotation(eta) @ _matrix(obj.com)
     return 0.5 * v.T @ M @ v - obj.mass * ca.dot(ca.DM(obj.gravity), c)

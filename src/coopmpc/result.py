@@ -5,7 +5,9 @@ Z obstacles, C state constraint rows, T torque rows):
 ``t`` (K), ``x`` (K, nx), ``object_pose`` (K, 6), ``object_velocity`` (K, 6), ``q`` (K, n),
 ``ee_pose`` (K, N, 6), ``t_sample`` (S), ``u`` (S, nu), ``solve_time`` (S),
 ``solver_status`` (S), ``fallback`` (S), ``iterations`` (S), ``x_des`` (S, nx, the goal in
-force), ``u_lower``/``u_upper`` (S, nu), ``torque``/``torque_lower``/``torque_upper`` (S, T),
+force), ``u_applied`` (S, nu, the input the plant got: ``u`` delayed), ``x_measured``
+(S, nx, what the controller saw), ``disturbance`` (S, 6, the wrench on the object),
+``u_lower``/``u_upper`` (S, nu), ``torque``/``torque_lower``/``torque_upper`` (S, T),
 ``body_center`` (K, B, 3), ``body_shape`` (K, B, 3, 3), ``obstacle_center`` (K, Z, 3),
 ``obstacle_shape`` (K, Z, 3, 3), ``constraint``/``constraint_lower``/``constraint_upper``
 (K, C), ``det_JJt`` (K, N), ``qdot`` (K, n), ``grasp_residual`` (K, 7 N), and ``meta``, a
@@ -43,6 +45,9 @@ PER_POINT = (
 )
 PER_SAMPLE = (
     "u",
+    "u_applied",
+    "x_measured",
+    "disturbance",
     "solve_time",
     "solver_status",
     "fallback",

@@ -361,6 +361,44 @@ class ControllerSpec(Strict):
         return int(round(self.horizon / self.h))
 
 
+class PlantObjectSpec(Strict):
+    """The object as it really is, where it differs from the model (``null``: as modelled)."""
+
+    mass: float | None = Field(None, gt=0, le=LARGEST)
+    inertia: SpdInertia | None = None
+    com: Vec3 | None = None
+
+
+class NoiseSpec(Strict):
+    """Standard deviations of the measured state's noise (Gaussian, seeded): object pose
+    (m, rad), object velocity (m/s, rad/s), joints (m or rad)."""
+
+    pose: float = Field(0.0, ge=0, le=LARGEST)
+    velocity: float = Field(0.0, ge=0, le=LARGEST)
+    joints: float = Field(0.0, ge=0, le=LARGEST)
+    seed: int = 0
+
+
+class DisturbanceSpec(Strict):
+    """An external wrench on the object (world axes, moment about the object frame's origin):
+    ``wrench`` from time ``start`` on, plus, if ``sigma`` > 0, a seeded Gaussian wrench of that
+    standard deviation per entry, drawn anew at every sample."""
+
+    wrench: tuple[float, float, float, float, float, float] = (0.0,) * 6
+    start: float = Field(0.0, ge=0)
+    sigma: float = Field(0.0, ge=0, le=LARGEST)
+    seed: int = 0
+
+
+class PlantSpec(Strict):
+    """How the simulated plant differs from the controller's model (default: it does not)."""
+
+    object: PlantObjectSpec = PlantObjectSpec()
+    measurement_noise: NoiseSpec = NoiseSpec()
+    input_delay: int = Field(0, ge=0, le=100, description="samples between a decision and its application")
+    disturbance: DisturbanceSpec = DisturbanceSpec()
+
+
 class Scenario(Strict):
     """A complete scenario file."""
 
@@ -385,6 +423,7 @@ class Scenario(Strict):
     object_velocity0: list[float] | None = None
     object_pose_des: list[float]
     controller: ControllerSpec
+    plant: PlantSpec = PlantSpec()
 
     @model_validator(mode="after")
     def _dimensions(self) -> Scenario:

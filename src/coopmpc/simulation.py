@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -35,6 +36,34 @@ if TYPE_CHECKING:
     from coopmpc.build import Problem
 
 
+@dataclass(frozen=True)
+class PlantModel:
+    """How the plant differs from the controller's model (the default: it does not).
+
+    ``theta``: the object's true parameters (:data:`coopmpc.object.OBJECT_PARAMETERS`; None:
+    the model's); ``noise_std``: standard deviation of each measured state entry;
+    ``input_delay``: samples between a decision and its application (the holding wrench
+    at the start is applied meanwhile); a disturbance ``wrench`` on the object from
+    ``disturbance_start`` on, plus a Gaussian one of ``disturbance_sigma`` drawn per sample.
+    """
+
+    theta: np.ndarray | None = None
+    noise_std: np.ndarray | None = None
+    noise_seed: int = 0
+    input_delay: int = 0
+    wrench: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    disturbance_start: float = 0.0
+    disturbance_sigma: float = 0.0
+    disturbance_seed: int = 0
+
+    def disturbance(self, t: float, rng: np.random.Generator) -> np.ndarray:
+        """The wrench on the object over the sample starting at t."""
+        w = self.wrench.copy() if t >= self.disturbance_start else np.zeros(6)
+        if self.disturbance_sigma > 0:
+            w += rng.normal(0.0, self.disturbance_sigma, 6)
+        return w
+
+
 class Plant:
     """The true system: ``step(x, u, t0, h)`` integrates over one sampling period.
 
@@ -51,7 +80,7 @@ class Plant:
         theta: np.ndarray | None = None,
     ) -> None:
         self.f = system.f_param
-        self.theta = system.theta_nominal if theta is None else np.asarray(theta, float)
+        self.theta = np.array(system.theta_nominal if theta is None else theta, float)  # its own copy
         self.rtol, self.atol, self.record = rtol, atol, record
         self.max_evaluations = max_evaluations
 
@@ -126,11 +155,28 @@ class _Recorder:
         self.state_bounds: list[tuple[np.ndarray, np.ndarray]] = []  # per sample (the limits in force)
         self.torque: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (tau, lower, upper)
         self._bounds_version = -1
+        self.plant_side: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # measured, applied, push
 
-    def sample(self, t: float, x: np.ndarray, info: StepInfo) -> None:
-        """Record the decision taken at t (with the situation in force then)."""
+    def sample(
+        self,
+        t: float,
+        x: np.ndarray,
+        info: StepInfo,
+        measured: np.ndarray | None = None,
+        applied: np.ndarray | None = None,
+        disturbance: np.ndarray | None = None,
+    ) -> None:
+        """Record the decision taken at t (with the situation in force then), the state the
+        controller measured, the input the plant got and the wrench that pushed the object."""
         ocp = self.ocp
         self.samples.append((t, info))
+        self.plant_side.append(
+            (
+                x if measured is None else measured,
+                info.u if applied is None else applied,
+                np.zeros(6) if disturbance is None else np.array(disturbance),
+            )
+        )
         self.goal.append(ocp.x_des.copy())
         u0 = ocp.layout.u_index(0)
         self.u_bounds.append((ocp.lbw[u0].copy(), ocp.ubw[u0].copy()))
@@ -198,6 +244,9 @@ class _Recorder:
             "fallback": np.array([i.fallback for i in infos], bool),
             "iterations": np.array([i.iterations for i in infos], int),
             "x_des": np.array(self.goal[:S], float).reshape(-1, sys_.nx),
+            "x_measured": np.array([v[0] for v in self.plant_side[:S]], float).reshape(-1, sys_.nx),
+            "u_applied": np.array([v[1] for v in self.plant_side[:S]], float).reshape(-1, sys_.nu),
+            "disturbance": np.array([v[2] for v in self.plant_side[:S]], float).reshape(-1, 6),
             "u_lower": np.array([b[0] for b in self.u_bounds[:S]], float).reshape(-1, sys_.nu),
             "u_upper": np.array([b[1] for b in self.u_bounds[:S]], float).reshape(-1, sys_.nu),
             **{
@@ -286,7 +335,8 @@ def _run(
     backend = make_backend(solver, ocp, {**base_options, **(solver_options or {})}, problem.time_limit)
     controller = Controller(ocp, backend)
     interrupts.check()  # a signal CasADi swallowed while building (an nlpsol's set-up) stops here
-    plant = Plant(system, theta=problem.situation.theta)
+    truth = problem.plant
+    plant = Plant(system, theta=problem.situation.theta if truth.theta is None else truth.theta)
     s = problem.situation
     world = World(s.obstacle_center.copy(), s.obstacle_velocity.copy(), s.obstacle_shape.copy())
     steps = int(round(duration / h))
@@ -327,15 +377,23 @@ def _run(
     out_path = Path(out_dir) / "result.npz" if out_dir is not None else None
     status, complete = "running", False
     checkpoint_failed = False
+    noise = np.random.default_rng(truth.noise_seed)
+    pushes = np.random.default_rng(truth.disturbance_seed)
+    # inputs decided but not yet applied (input delay): the start's holding wrench meanwhile
+    pending = deque([system.holding_wrench(x, s.theta)] * truth.input_delay)
     try:
         for k in range(steps):
             t = k * h
             if world.moving:  # what the robots perceive of the obstacles now
                 controller.set_obstacles(centers=world.centers(t))
-            info = controller.step(x)
+            measured = x if truth.noise_std is None else x + noise.normal(0.0, truth.noise_std)
+            info = controller.step(measured)
             interrupts.check()  # a solver may have swallowed the signal
-            rec.sample(t, x, info)
-            ts, xs = plant.step(x, info.u, t, h)
+            pending.append(info.u)
+            applied = pending.popleft()
+            plant.theta[10:16] = truth.disturbance(t, pushes)
+            rec.sample(t, x, info, measured, applied, plant.theta[10:16])
+            ts, xs = plant.step(x, applied, t, h)
             rec.t.extend(ts)
             rec.x.extend(xs)
             x = xs[-1]
