@@ -404,11 +404,11 @@ def _run(
             if out_path is not None and checkpoint_every and (k + 1) % checkpoint_every == 0:
                 checkpoint_failed = _checkpoint(rec, out_path, wall0, checkpoint_failed)
         status, complete = "complete", True
-    except interrupts.Interrupted as e:
+    except KeyboardInterrupt as e:  # ours, or one CasADi raised anew when it met ours inside a call
         status = "interrupted"
-        meta["signal"] = e.name
-    except KeyboardInterrupt:
-        status = "interrupted"
+        signum = e.signum if isinstance(e, interrupts.Interrupted) else interrupts.received()
+        if signum is not None:
+            meta["signal"] = interrupts.Interrupted(signum).name
     except Exception as e:  # noqa: BLE001 - any failure must still leave a result
         status = f"failed: {type(e).__name__}: {e}"
     with interrupts.deferred():  # written whole, even when a signal arrives now
