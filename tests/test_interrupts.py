@@ -11,7 +11,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -61,7 +60,9 @@ def test_a_signal_during_the_loop_stops_it_with_a_whole_result(tmp_path, sig, co
 
 def test_a_signal_during_the_build_stops_at_once_and_says_so(tmp_path):
     proc = start(tmp_path, "ground-4-3d")  # seconds of symbolic work before the first sample
-    time.sleep(1.5)
+    for line in proc.stderr:  # built; now transcribing the OCP and setting up IPOPT
+        if "running ground-4-3d" in line:
+            break
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 143, err[-2000:]
