@@ -133,3 +133,20 @@ def test_load_result_rejects_a_foreign_file(tmp_path):
     np.savez(tmp_path / "result.npz", t=np.zeros(3))
     with pytest.raises(ValueError, match="not a coopmpc result"):
         load_result(tmp_path)
+
+
+def test_the_torque_input_set_is_recorded_and_audited():
+    """input_set: torque bounds J_i^T u_i instead of u: the run records the torques and their
+    bounds, keeps them, and the audit counts one pushed past its bound."""
+    from coopmpc import Problem, build, load_scenario
+    from coopmpc.analysis import compute_metrics
+    from coopmpc.result import Result
+
+    problem: Problem = build(load_scenario("paper-2").with_changes({"controller.input_set": "torque"}))
+    result = simulate(problem, solver="rti", duration=0.3)
+    assert result.torque.shape == (3, problem.system.nq)
+    assert (result.u_upper == np.inf).all() and (result.torque_upper == 10).all()
+    assert compute_metrics(result).u_bound_violations == 0
+    arrays = {k: v.copy() for k, v in result.arrays.items()}
+    arrays["torque"][1, 2] = 10.5
+    assert compute_metrics(Result(arrays, result.meta)).u_bound_violations == 1

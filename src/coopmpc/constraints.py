@@ -271,9 +271,9 @@ def input_constraints(
     ``tau_i = J_i^T u_i`` of Problem 1 bounded componentwise by u_max, exactly
     (the paper's norm bound on u_i approximates this).
     """
-    u_max = np.asarray(limits.u_max, float)
+    u_lo, u_hi, tau_lo, tau_hi = input_bounds(limits, input_set)
     if input_set == "box":
-        return -u_max, u_max, None
+        return u_lo, u_hi, None
     x, u = system.x_sym, system.u_sym
     _, _, q = system.split(x)
     taus = []
@@ -282,9 +282,20 @@ def input_constraints(
         taus.append(J.T @ u[i * system.m : (i + 1) * system.m])
     fn = ca.Function("torques", [x, u], [ca.vertcat(*taus)], ["x", "u"], ["tau"], CALL_DERIVATIVES)
     names = [f"{n} torque" for n in system.state_names[2 * system.m :]]
-    cs = ConstraintSet(fn, -u_max, u_max, names, ["torque"] * len(names), np.zeros(0))
-    big = np.full_like(u_max, np.inf)
-    return -big, big, cs
+    cs = ConstraintSet(fn, tau_lo, tau_hi, names, ["torque"] * len(names), np.zeros(0))
+    return u_lo, u_hi, cs
+
+
+def input_bounds(
+    limits: Limits, input_set: Literal["box", "torque"] = "box"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(u lower, u upper, torque lower, torque upper) of the input set U (numbers, no model):
+    ``box`` bounds u by ``±u_max`` (no torque rows), ``torque`` the torques by it (u free)."""
+    u_max = np.asarray(limits.u_max, float)
+    free = np.full_like(u_max, np.inf)
+    if input_set == "box":
+        return -u_max, u_max, np.zeros(0), np.zeros(0)
+    return -free, free, -u_max, u_max
 
 
 def state_constraint_report(cs: ConstraintSet, x: np.ndarray, env: np.ndarray | None = None) -> list[str]:

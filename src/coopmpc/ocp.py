@@ -53,6 +53,7 @@ from coopmpc.constraints import (
     CollisionMethod,
     ConstraintSet,
     Limits,
+    input_bounds,
     input_constraints,
     obstacle_env,
     state_constraints,
@@ -527,7 +528,7 @@ class OptimalControlProblem:
         s = self.situation
         s_lo, s_hi = self._state_bounds(s.limits.backoff)
         barrier = self._barrier
-        _, _, torque = input_constraints(self.system, s.limits, self.config.input_set)
+        _, _, tau_lo, tau_hi = input_bounds(s.limits, self.config.input_set)
         substeps = self.config.rk_substeps
         lows, highs = [], []
         for tag, size, j in self._row_blocks:
@@ -536,7 +537,7 @@ class OptimalControlProblem:
             elif tag == "node":
                 lo, hi = s_lo[~barrier], s_hi[~barrier]
             elif tag == "torque":
-                lo, hi = torque.lower, torque.upper
+                lo, hi = tau_lo, tau_hi
             elif tag == "barrier":
                 gamma_j = 1 - (1 - s.gamma) ** (j / substeps)
                 lo, hi = gamma_j * s_lo[barrier], s_hi[barrier]
@@ -550,7 +551,7 @@ class OptimalControlProblem:
         if not self._row_blocks:  # before the transcription
             return
         self.lbg, self.ubg = self._bounds()
-        u_lo, u_hi, _ = input_constraints(self.system, self.situation.limits, self.config.input_set)
+        u_lo, u_hi, _, _ = input_bounds(self.situation.limits, self.config.input_set)
         lbw, ubw = np.full(self.layout.nw, -np.inf), np.full(self.layout.nw, np.inf)
         for k in range(self.N):
             lbw[self.layout.u_index(k)], ubw[self.layout.u_index(k)] = u_lo, u_hi
@@ -586,9 +587,9 @@ class OptimalControlProblem:
         states = self.config.rk_substeps
         lows, highs = [lo] * states, [hi] * states
         if self.torque_set is not None:
-            _, _, torque = input_constraints(self.system, self.situation.limits, self.config.input_set)
-            lows.append(torque.lower)
-            highs.append(torque.upper)
+            _, _, tau_lo, tau_hi = input_bounds(self.situation.limits, self.config.input_set)
+            lows.append(tau_lo)
+            highs.append(tau_hi)
         return np.concatenate(lows), np.concatenate(highs)
 
     def terminal_input(self, x: np.ndarray) -> np.ndarray:

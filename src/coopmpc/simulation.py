@@ -25,7 +25,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from coopmpc import __version__, interrupts
-from coopmpc.constraints import collision_pairs, input_constraints, obstacle_env, pair_name
+from coopmpc.constraints import collision_pairs, input_bounds, obstacle_env, pair_name
 from coopmpc.controller import Controller, StepInfo
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.result import Result
@@ -185,9 +185,9 @@ class _Recorder:
             self._bounds, self._bounds_version = (cs.lower, cs.upper), ocp.version
         self.state_bounds.append(self._bounds)
         if ocp.torque_set is not None:
-            _, _, torque = input_constraints(ocp.system, ocp.situation.limits, ocp.config.input_set)
+            _, _, tau_lo, tau_hi = input_bounds(ocp.situation.limits, ocp.config.input_set)
             tau = np.array(ocp.torque_set.function(x, info.u)).ravel()
-            self.torque.append((tau, torque.lower, torque.upper))
+            self.torque.append((tau, tau_lo, tau_hi))
 
     def result(self, complete: bool, status: str, wall: float) -> Result:
         sys_, ocp, world = self.problem.system, self.ocp, self.world
