@@ -137,7 +137,7 @@ class ConstraintSet:
 
     def with_limits(self, system: System, limits: Limits) -> ConstraintSet:
         """The same rows with the bounds of ``limits``."""
-        lower, upper = _state_bounds(system, limits, self.names)
+        lower, upper = _state_bounds(system, limits, self.kinds)
         return replace(self, lower=lower, upper=upper)
 
 
@@ -177,24 +177,20 @@ def _theta_rows(system: System) -> list[tuple[int, str]]:
     return rows
 
 
-def _state_bounds(system: System, limits: Limits, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of the rows ``names`` (as :func:`state_constraints` lays them out) from ``limits``."""
+def _state_bounds(system: System, limits: Limits, kinds: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of the rows of kinds ``kinds`` (as :func:`state_constraints` lays them out) from ``limits``."""
     bounded = [
         k for k in range(system.nq) if np.isfinite(limits.q_lower[k]) or np.isfinite(limits.q_upper[k])
     ]
-    joint_rows = sum(1 for n in names if n.endswith(" joint bound"))
+    joint_rows = kinds.count("joint")
     if len(bounded) != joint_rows:
         raise ValueError(
             f"limits bound {len(bounded)} joints but the constraint set was built with {joint_rows}: "
             "which joints are bounded is part of the structure; build the problem anew to change it"
         )
-    lo, hi = [], []
-    n_clear = sum(1 for n in names if n.startswith("clearance "))
-    lo += [0.0] * n_clear
-    hi += [np.inf] * n_clear
-    for _ in _theta_rows(system):
-        lo.append(-limits.theta_max)
-        hi.append(limits.theta_max)
+    n_clear = sum(k in COLLISION_KINDS for k in kinds)
+    lo = [0.0] * n_clear + [-limits.theta_max] * kinds.count("theta")
+    hi = [np.inf] * n_clear + [limits.theta_max] * kinds.count("theta")
     lo += list(np.asarray(limits.det_min, float))
     hi += [np.inf] * system.n_agents
     lo += [limits.q_lower[k] for k in bounded]
@@ -257,7 +253,7 @@ def state_constraints(
     fn = ca.Function(
         "state_constraints", [x, env], [ca.vertcat(*exprs)], ["x", "env"], ["g"], CALL_DERIVATIVES
     )
-    lower, upper = _state_bounds(system, limits, names)
+    lower, upper = _state_bounds(system, limits, kinds)
     env0 = np.zeros(env.shape[0]) if env0 is None else np.asarray(env0, float)
     return ConstraintSet(fn, lower, upper, names, kinds, env0)
 

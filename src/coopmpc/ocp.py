@@ -426,7 +426,12 @@ class OptimalControlProblem:
         self.set_situation(replace(s, limits=s.limits.changed(**limit_keys), **values))
 
     def parameters(self, x0: np.ndarray) -> np.ndarray:
-        """p for a measured state, in the current situation."""
+        """p for a measured state, in the current situation (everything but x0 kept from the last
+        change of the situation: the solvers call this at every sample)."""
+        return np.concatenate([np.asarray(x0, float), self.p_situation])
+
+    def _situation_parameters(self) -> np.ndarray:
+        """The entries of p after x0 (:class:`ParameterLayout`), from the current situation."""
         s = self.situation
         obstacles = [
             np.r_[c, v, np.linalg.inv(P).ravel()]
@@ -434,7 +439,6 @@ class OptimalControlProblem:
         ]
         return np.concatenate(
             [
-                np.asarray(x0, float),
                 self.x_des,
                 self.u_ref,
                 np.asarray(s.Q_diag, float),
@@ -521,14 +525,14 @@ class OptimalControlProblem:
 
     def _state_bounds(self, margin: float) -> tuple[np.ndarray, np.ndarray]:
         """The state constraints' bounds in the current limits, tightened by ``margin``."""
-        return self.state_set.with_limits(self.system, self.situation.limits).tightened(margin)
+        return self.current_state_set.tightened(margin)
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(lbg, ubg) of the transcription's rows for the current situation."""
         s = self.situation
         s_lo, s_hi = self._state_bounds(s.limits.backoff)
         barrier = self._barrier
-        _, _, tau_lo, tau_hi = input_bounds(s.limits, self.config.input_set)
+        tau_lo, tau_hi = self.torque_lower, self.torque_upper
         substeps = self.config.rk_substeps
         lows, highs = [], []
         for tag, size, j in self._row_blocks:
@@ -548,10 +552,17 @@ class OptimalControlProblem:
         return np.concatenate(lows), np.concatenate(highs)
 
     def _update_bounds(self) -> None:
+        """The numbers that follow the situation: every bound, and the parameters but x0."""
+        self.p_situation = self._situation_parameters()
+        # the state constraints with the bounds in force (untightened: what a result is audited by)
+        self.current_state_set = self.state_set.with_limits(self.system, self.situation.limits)
+        self.u_lower, self.u_upper, self.torque_lower, self.torque_upper = input_bounds(
+            self.situation.limits, self.config.input_set
+        )
         if not self._row_blocks:  # before the transcription
             return
         self.lbg, self.ubg = self._bounds()
-        u_lo, u_hi, _, _ = input_bounds(self.situation.limits, self.config.input_set)
+        u_lo, u_hi = self.u_lower, self.u_upper
         lbw, ubw = np.full(self.layout.nw, -np.inf), np.full(self.layout.nw, np.inf)
         for k in range(self.N):
             lbw[self.layout.u_index(k)], ubw[self.layout.u_index(k)] = u_lo, u_hi
@@ -587,9 +598,8 @@ class OptimalControlProblem:
         states = self.config.rk_substeps
         lows, highs = [lo] * states, [hi] * states
         if self.torque_set is not None:
-            _, _, tau_lo, tau_hi = input_bounds(self.situation.limits, self.config.input_set)
-            lows.append(tau_lo)
-            highs.append(tau_hi)
+            lows.append(self.torque_lower)
+            highs.append(self.torque_upper)
         return np.concatenate(lows), np.concatenate(highs)
 
     def terminal_input(self, x: np.ndarray) -> np.ndarray:

@@ -25,7 +25,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from coopmpc import __version__, interrupts
-from coopmpc.constraints import collision_pairs, input_bounds, obstacle_env, pair_name
+from coopmpc.constraints import collision_pairs, obstacle_env, pair_name
 from coopmpc.controller import Controller, StepInfo
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.result import Result
@@ -154,7 +154,6 @@ class _Recorder:
         self.u_bounds: list[tuple[np.ndarray, np.ndarray]] = []
         self.state_bounds: list[tuple[np.ndarray, np.ndarray]] = []  # per sample (the limits in force)
         self.torque: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (tau, lower, upper)
-        self._bounds_version = -1
         self.plant_side: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # measured, applied, push
 
     def sample(
@@ -162,32 +161,21 @@ class _Recorder:
         t: float,
         x: np.ndarray,
         info: StepInfo,
-        measured: np.ndarray | None = None,
-        applied: np.ndarray | None = None,
-        disturbance: np.ndarray | None = None,
+        measured: np.ndarray,
+        applied: np.ndarray,
+        disturbance: np.ndarray,
     ) -> None:
-        """Record the decision taken at t (with the situation in force then), the state the
-        controller measured, the input the plant got and the wrench that pushed the object."""
+        """Record the decision taken at t with the bounds in force then, the state the controller
+        measured, the input the plant got and the wrench that pushed the object."""
         ocp = self.ocp
         self.samples.append((t, info))
-        self.plant_side.append(
-            (
-                x if measured is None else measured,
-                info.u if applied is None else applied,
-                np.zeros(6) if disturbance is None else np.array(disturbance),
-            )
-        )
+        self.plant_side.append((measured, applied, np.array(disturbance)))
         self.goal.append(ocp.x_des.copy())
-        u0 = ocp.layout.u_index(0)
-        self.u_bounds.append((ocp.lbw[u0].copy(), ocp.ubw[u0].copy()))
-        if self._bounds_version != ocp.version:  # the limits in force, recomputed when they change
-            cs = ocp.state_set.with_limits(ocp.system, ocp.situation.limits)
-            self._bounds, self._bounds_version = (cs.lower, cs.upper), ocp.version
-        self.state_bounds.append(self._bounds)
+        self.u_bounds.append((ocp.u_lower, ocp.u_upper))
+        self.state_bounds.append((ocp.current_state_set.lower, ocp.current_state_set.upper))
         if ocp.torque_set is not None:
-            _, _, tau_lo, tau_hi = input_bounds(ocp.situation.limits, ocp.config.input_set)
             tau = np.array(ocp.torque_set.function(x, info.u)).ravel()
-            self.torque.append((tau, tau_lo, tau_hi))
+            self.torque.append((tau, ocp.torque_lower, ocp.torque_upper))
 
     def result(self, complete: bool, status: str, wall: float) -> Result:
         sys_, ocp, world = self.problem.system, self.ocp, self.world
