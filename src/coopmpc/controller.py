@@ -1,13 +1,17 @@
-"""The sampled-data NMPC loop of eq. (control_input_star).
+"""The sampled-data NMPC loop of eq. (control_input_star), with a safe fallback.
 
 At each sampling time t_i: take x(t_i), solve the OCP warm-started from the shifted
-previous solution, and apply the first input over [t_i, t_i + h). If the solver
-fails, exceeds its time limit, or returns a non-finite input, apply the previous
-plan shifted by one interval, the admissible input u-bar of the paper's feasibility
-proof (Appendix C): the rest of the last plan, then the terminal controller u_f
-(the LQR of the Riccati terminal weight, clipped to U). Each is recorded as a
-fallback. The controller never raises on a failed solve and never returns a
-non-finite input.
+previous solution, and apply the first input over [t_i, t_i + h). The OCP's state
+constraints are softened (:class:`~coopmpc.ocp.SoftConstraints`), so a measured state the
+model did not foresee still has a plan: the one that violates the constraints least.
+Such a sample is *softened* (its slack and the rows it relaxes are reported) and its
+input applied. If the solver fails outright (its own failure, a time limit, a
+non-finite plan), the controller brakes (:class:`~coopmpc.braking.Brake`): it brings the
+team to rest holding the object, with inputs in U, by the braking action that keeps
+the nearest constraint furthest inside; a *fallback*. The controller never raises on a
+failed solve and never returns a non-finite input. Every sample that is not a plain
+success carries a diagnosis: the solver's status, the slack, the relaxed rows and the
+state constraints nearest their bounds at the measured state.
 
 The situation may change while the loop runs: :meth:`Controller.set_goal`,
 :meth:`~Controller.set_obstacles` and :meth:`~Controller.set_parameters` take effect
@@ -17,17 +21,24 @@ parameters and bounds); the warm start is kept.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from coopmpc.braking import Brake
+from coopmpc.constraints import obstacle_env
 from coopmpc.ocp import OptimalControlProblem
-from coopmpc.solvers import Backend
+from coopmpc.solvers import Backend, Solution
 
 
 @dataclass
 class StepInfo:
-    """What happened at one sampling time."""
+    """What happened at one sampling time: the input, the solver's status, whether the
+    solve succeeded, was softened (``slack``: its largest relative slack) or failed
+    (``fallback``: the controller braked), and for every sample but a plain success a
+    ``diagnosis`` (:meth:`Controller.diagnose`)."""
 
     u: np.ndarray
     status: str
@@ -36,15 +47,64 @@ class StepInfo:
     solve_time: float
     iterations: int
     objective: float
+    softened: bool = False
+    slack: float = 0.0
+    diagnosis: dict[str, Any] = field(default_factory=dict)
+
+
+class PredictionErrorMargin:
+    """Tightens the state constraints by the model's observed prediction error.
+
+    At every sample the state the model predicted from the last measurement and input,
+    ``F(x_{i-1}, u_{i-1})``, is compared with the one measured, row by row of the state
+    constraints: ``e_i = |g(x_i) - g(F(x_{i-1}, u_{i-1}))|``. The OCP's bounds are moved
+    inwards by ``factor * max(e)`` over the last ``window`` samples (the situation's
+    ``state_margin``), so that a plant that keeps leaving the prediction (a heavier object,
+    a push, a delay) is kept inside its bounds by the margin it has shown it needs. With a
+    perfect model e is the integration error alone (1e-9 or less), and nothing changes.
+    An empirical bound from data, not a guarantee: a mismatch that grows faster than the
+    window learns it can still cross a bound (the slacks then keep the OCP solvable).
+    """
+
+    def __init__(self, ocp: OptimalControlProblem, factor: float = 1.5, window: int = 50) -> None:
+        self.ocp, self.factor = ocp, factor
+        self.errors: deque[np.ndarray] = deque(maxlen=window)
+        self.last: tuple[np.ndarray, np.ndarray] | None = None
+
+    def observe(self, x: np.ndarray) -> np.ndarray | None:
+        """The margin for this sample, having measured x (None: no change)."""
+        ocp = self.ocp
+        if self.last is None or self.factor == 0 or not ocp.config.parametric:
+            return None
+        x_prev, u_prev = self.last
+        s, cs = ocp.situation, ocp.current_state_set
+        x_pred = np.array(ocp.F(x_prev, u_prev, s.theta)[0]).ravel()
+        env = obstacle_env(s.obstacle_center, s.obstacle_shape)
+        e = np.abs(cs(x, env) - cs(x_pred, env))
+        if not np.all(np.isfinite(e)):
+            return None
+        self.errors.append(e)
+        return self.factor * np.max(self.errors, axis=0)
+
+    def applied(self, x: np.ndarray, u: np.ndarray) -> None:
+        """The input decided at the measured state x (what the next prediction starts from)."""
+        self.last = (np.array(x, float), np.array(u, float))
 
 
 class Controller:
-    """NMPC controller: a plain object with a ``step(x) -> StepInfo``."""
+    """NMPC controller: a plain object with a ``step(x) -> StepInfo``.
 
-    def __init__(self, ocp: OptimalControlProblem, backend: Backend) -> None:
+    ``error_margin``: (factor, window) of the :class:`PredictionErrorMargin` (factor 0: off).
+    """
+
+    def __init__(
+        self, ocp: OptimalControlProblem, backend: Backend, error_margin: tuple[float, int] = (1.5, 50)
+    ) -> None:
         self.ocp = ocp
         self.backend = backend
-        self.plan: np.ndarray | None = None  # last admissible w
+        self.brake = Brake(ocp)
+        self.margin = PredictionErrorMargin(ocp, *error_margin)
+        self.plan: np.ndarray | None = None  # last applied plan's w
         self.lam: np.ndarray | None = None
         self.plan_age = 0  # samples since the plan was computed (its input index now)
 
@@ -58,33 +118,75 @@ class Controller:
         self.ocp.set_obstacles(**obstacles)
 
     def set_parameters(self, **values: object) -> None:
-        """Weights, load, barrier decay or bounds by name (see
+        """Weights, load, barrier decay, slack weight or bounds by name (see
         :meth:`~coopmpc.ocp.OptimalControlProblem.set_parameters`)."""
         self.ocp.set_parameters(**values)
 
-    def _fallback_input(self, x: np.ndarray) -> np.ndarray:
-        """u-bar: the last plan's input for the current interval, then the terminal controller u_f."""
-        if self.plan is None or self.plan_age >= self.ocp.N:
-            return self.ocp.terminal_input(x)
-        _, U = self.ocp.layout.unpack(self.plan)
-        return U[self.plan_age]
+    def _guess(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The warm start: the last plan shifted to now, or (none, or older than the horizon)
+        the cold start that holds x."""
+        ocp = self.ocp
+        if self.plan is None or self.plan_age + 1 >= ocp.N:
+            return ocp.initial_guess(x), None
+        self.plan_age += 1
+        guess = self.plan
+        for _ in range(self.plan_age):
+            guess = ocp.shifted_guess(guess, x)
+        return guess, (self.lam if self.plan_age == 1 else None)
+
+    def diagnose(self, x: np.ndarray, sol: Solution) -> dict[str, Any]:
+        """The solver's status, the slack and the three most relaxed rows of the plan, and the
+        three state constraints nearest (or beyond) their bounds at the measured state x."""
+        ocp = self.ocp
+        s, cs = ocp.situation, ocp.current_state_set
+        g = cs(x, obstacle_env(s.obstacle_center, s.obstacle_shape))
+        out: dict[str, Any] = {
+            "status": sol.status,
+            "slack": sol.max_slack,
+            "nearest": [[name, margin] for name, margin in cs.nearest(g)],
+        }
+        if ocp.soft is not None and sol.slack.size:
+            top = np.argsort(sol.slack)[::-1][:3]
+            out["relaxed"] = [[ocp.soft.names[k], float(sol.slack[k])] for k in top if sol.slack[k] > 0]
+        return out
 
     def step(self, x: np.ndarray) -> StepInfo:
         """Compute the input to apply over the next sampling period from the measured state."""
         ocp = self.ocp
-        lam = None
-        if self.plan is None:
-            guess = ocp.initial_guess(x)
-        else:
-            self.plan_age += 1
-            guess = self.plan
-            for _ in range(self.plan_age):
-                guess = ocp.shifted_guess(guess, x)
-            lam = self.lam if self.plan_age == 1 else None
+        margin = self.margin.observe(x)
+        if margin is not None:
+            ocp.set_parameters(state_margin=margin)
+        guess, lam = self._guess(x)
         sol = self.backend.solve(x, guess, lam)
         u = ocp.layout.unpack(sol.w)[1][0]
-        if sol.success and np.all(np.isfinite(u)):
+        solved = (sol.success or sol.softened) and bool(np.all(np.isfinite(u)))
+        if solved:
             self.plan, self.lam, self.plan_age = sol.w, sol.lam_g, 0
-            return StepInfo(u, sol.status, True, False, sol.solve_time, sol.iterations, sol.objective)
-        u = self._fallback_input(x)
-        return StepInfo(u, sol.status, False, True, sol.solve_time, sol.iterations, sol.objective)
+        info = StepInfo(
+            u,
+            sol.status,
+            sol.success and solved,
+            not solved,
+            sol.solve_time,
+            sol.iterations,
+            sol.objective,
+            softened=sol.softened and solved,
+            slack=sol.max_slack,
+        )
+        if info.success:
+            self.margin.applied(x, u)
+            return info
+        info.diagnosis = self.diagnose(x, sol)
+        if not solved:
+            if np.all(np.isfinite(x)):
+                braking = self.brake.choose(x)
+                info.u = braking.u
+                info.diagnosis["brake"] = {
+                    "rate": braking.rate,
+                    "nearest": braking.nearest,
+                    "margin": braking.margin,
+                }
+            if not np.all(np.isfinite(info.u)):
+                info.u = np.clip(ocp.u_hold, ocp.u_lower, ocp.u_upper)
+        self.margin.applied(x, info.u)
+        return info

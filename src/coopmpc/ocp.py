@@ -154,26 +154,37 @@ def riccati_terminal_weight(
 
 @dataclass
 class OcpLayout:
-    """Where each stage's variables sit in w."""
+    """Where each stage's variables sit in w: ``[x_0, u_0, s_0, x_1, u_1, s_1, ..., x_N]``,
+    with ``ns[k]`` slack variables s_k after u_k (none by default)."""
 
     nx: int
     nu: int
     N: int
+    ns: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        self.ns = tuple(self.ns) or (0,) * self.N
+        self._start = np.concatenate([[0], np.cumsum([self.nx + self.nu + n for n in self.ns])]).astype(int)
 
     def x_index(self, k: int) -> slice:
         """Slice of x_k in w."""
-        start = k * (self.nx + self.nu)
+        start = int(self._start[k])
         return slice(start, start + self.nx)
 
     def u_index(self, k: int) -> slice:
         """Slice of u_k in w."""
-        start = k * (self.nx + self.nu) + self.nx
+        start = int(self._start[k]) + self.nx
         return slice(start, start + self.nu)
+
+    def s_index(self, k: int) -> slice:
+        """Slice of the slacks s_k in w."""
+        start = int(self._start[k]) + self.nx + self.nu
+        return slice(start, start + self.ns[k])
 
     @property
     def nw(self) -> int:
         """Number of decision variables."""
-        return self.N * (self.nx + self.nu) + self.nx
+        return int(self._start[self.N]) + self.nx
 
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(X (N+1, nx), U (N, nu)) from w."""
@@ -183,13 +194,105 @@ class OcpLayout:
         return X, U
 
     def pack(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """w from (X, U)."""
+        """w from (X, U) (slacks zero)."""
         w = np.zeros(self.nw)
         for k in range(self.N + 1):
             w[self.x_index(k)] = X[k]
         for k in range(self.N):
             w[self.u_index(k)] = U[k]
         return w
+
+
+@dataclass(frozen=True)
+class RowBlock:
+    """Consecutive constraint rows of one stage: ``tag`` (``zero``: equalities, ``torque``,
+    ``node``: plain state rows, ``barrier``, ``terminal``), the RK4 substep ``j`` they are
+    evaluated at (``j = substeps``: the next node), and a name and kind per row."""
+
+    tag: str
+    j: int
+    names: list[str]
+    kinds: list[str]
+
+
+#: State-constraint kinds bounded from below only (one slack); the others are two-sided.
+LOWER_BOUNDED_KINDS = (*COLLISION_KINDS, "singularity")
+
+
+class SoftConstraints:
+    """The slack variables of the softened OCP (exact l1 penalty on the state constraints).
+
+    Every state-constraint row of the transcription (the plain rows, the barrier rows and
+    the terminal set; not the gaps, the initial state or the torques: inputs stay hard)
+    gets a slack ``s >= 0`` per side it can be violated on: ``g + E s`` must lie within the
+    row's bounds, ``E`` holding +1 for a lower and -1 for an upper slack. The cost adds
+    ``sum_i w_i s_i`` with ``w_i = rho / scale_i`` (``scale_i`` the largest finite bound of the
+    row, 1 if none: a relative violation costs rho). This is an exact penalty: when the hard
+    problem is feasible and every multiplier is below its weight, its solution is the soft
+    problem's with s = 0 (Fletcher, Practical Methods of Optimization, 12.3).
+
+    Slacks sit stage-wise after u_k (:attr:`layout`), so the softened QP keeps the OCP
+    structure. ``hard_index`` / ``slack_index`` locate the hard w and the slacks in it.
+    """
+
+    def __init__(self, ocp: OptimalControlProblem) -> None:
+        rows, signs, names, ns = [], [], [], []
+        row = 0
+        for k in range(ocp.N):
+            n_k = 0
+            for block in ocp._stage_blocks(k):
+                for name, kind in zip(block.names, block.kinds, strict=True):
+                    if block.tag in ("node", "barrier", "terminal"):
+                        if block.tag == "terminal":
+                            sides = [-1]
+                        elif block.tag == "barrier" or kind in LOWER_BOUNDED_KINDS:
+                            sides = [1]
+                        else:
+                            sides = [1, -1]
+                        for sign in sides:
+                            rows.append(row)
+                            signs.append(sign)
+                            names.append(f"{name} ({'lower' if sign > 0 else 'upper'} bound)")
+                            n_k += 1
+                    row += 1
+            ns.append(n_k)
+        self.rows, self.signs, self.names = np.array(rows, int), np.array(signs, float), names
+        self.n = len(rows)
+        self.E = ca.DM(ca.Sparsity.triplet(row, self.n, rows, list(range(self.n))), signs)
+        self.layout = OcpLayout(ocp.system.nx, ocp.system.nu, ocp.N, tuple(ns))
+        hard, slack = [], []
+        for k in range(ocp.N):
+            start = self.layout.x_index(k).start
+            hard += range(start, start + ocp.system.nx + ocp.system.nu)
+            slack += range(self.layout.s_index(k).start, self.layout.s_index(k).stop)
+        hard += range(self.layout.x_index(ocp.N).start, self.layout.nw)
+        self.hard_index, self.slack_index = np.array(hard, int), np.array(slack, int)
+
+    def scales(self, lbg: np.ndarray, ubg: np.ndarray) -> np.ndarray:
+        """Per slack: the largest finite bound of its row in magnitude (1 if none or zero)."""
+        bounds = np.abs(np.stack([lbg[self.rows], ubg[self.rows]]))
+        bounds[~np.isfinite(bounds)] = 0.0
+        scale = bounds.max(axis=0)
+        return np.where(scale > 0, scale, 1.0)
+
+    def weights(self, lbg: np.ndarray, ubg: np.ndarray, rho: float) -> np.ndarray:
+        """The penalty weights w_i = rho / scale_i."""
+        return rho / self.scales(lbg, ubg)
+
+    def minimal(self, g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray) -> np.ndarray:
+        """The smallest slacks that make hard rows g admissible (the violations, per side)."""
+        g = np.ravel(g)[self.rows]
+        lower = np.maximum(lbg[self.rows] - g, 0.0)
+        upper = np.maximum(g - ubg[self.rows], 0.0)
+        return np.where(self.signs > 0, lower, upper)
+
+    def embed(self, w: np.ndarray, s: np.ndarray | None = None) -> np.ndarray:
+        """The soft w of a hard w and slacks (default zero)."""
+        out = np.zeros(self.layout.nw)
+        out[self.hard_index] = w
+        if s is not None:
+            out[self.slack_index] = s
+        return out
 
 
 @dataclass(frozen=True)
@@ -201,6 +304,8 @@ class OcpConfig:
     (``Situation.P_diag``). ``barrier``: the collision rows as the discrete-time barrier
     ``h(x_{k+1}) >= (1 - gamma) h(x_k)`` (gamma a runtime parameter) instead of ``h >= 0``.
     ``parametric``: False compiles the situation in as constants (a new compile per value).
+    ``soft``: the state constraints get slack variables with an exact l1 penalty
+    (:class:`SoftConstraints`); False keeps them hard only.
     """
 
     h: float
@@ -213,6 +318,7 @@ class OcpConfig:
     input_cost: Literal["offset", "absolute"] = "offset"
     terminal_alpha: float | None = None
     parametric: bool = True
+    soft: bool = True
 
 
 @dataclass(frozen=True)
@@ -223,6 +329,11 @@ class Situation:
     given, ``theta`` the object's inertial parameters (:data:`coopmpc.object.OBJECT_PARAMETERS`),
     ``gamma`` the barrier's decay, obstacles by centre (Z, 3), velocity (Z, 3) and shape
     matrix P (Z, 3, 3) at the current time, and the bounds (:class:`~coopmpc.constraints.Limits`).
+    ``slack_weight``: rho of the exact penalty on the softened state constraints, per unit of
+    violation relative to the row's bound (:class:`SoftConstraints`). ``state_margin``: a further
+    tightening of each state-constraint row (absolute, in the row's units; at most a quarter
+    of the row's bound size is used), for instance the model's observed prediction error
+    (:class:`~coopmpc.controller.PredictionErrorMargin`).
     """
 
     x_des: np.ndarray
@@ -235,12 +346,14 @@ class Situation:
     obstacle_velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     obstacle_shape: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
     P_diag: np.ndarray | None = None
+    slack_weight: float = 1e4
+    state_margin: np.ndarray | None = None
 
 
 class ParameterLayout:
     """Where each runtime parameter sits in p (see the module docstring)."""
 
-    def __init__(self, nx: int, nu: int, n_obstacles: int) -> None:
+    def __init__(self, nx: int, nu: int, n_obstacles: int, n_slacks: int = 0) -> None:
         sizes = {
             "x0": nx,
             "x_des": nx,
@@ -251,6 +364,7 @@ class ParameterLayout:
             "theta": len(OBJECT_PARAMETERS),
             "gamma": 1,
             "obstacles": (OBSTACLE_ENV + 3) * n_obstacles,  # centre, velocity, inverse shape
+            "slack_weight": n_slacks,  # the penalty weight of every slack
         }
         self.slices: dict[str, slice] = {}
         start = 0
@@ -299,7 +413,6 @@ class OptimalControlProblem:
         self.h, self.N = config.h, config.intervals
         nx, nu, N = system.nx, system.nu, self.N
         self.layout = OcpLayout(nx, nu, N)
-        self.params = ParameterLayout(nx, nu, len(obstacle_names))
         self.F = rk4_step(system.f_param, self.h, config.rk_substeps)
         env0 = obstacle_env(situation.obstacle_center, situation.obstacle_shape)
         self.state_set: ConstraintSet = state_set or state_constraints(
@@ -309,11 +422,12 @@ class OptimalControlProblem:
         self._barrier = np.array(
             [config.barrier and k in COLLISION_KINDS for k in self.state_set.kinds], bool
         )
+        self.soft = SoftConstraints(self) if config.soft else None
+        self.params = ParameterLayout(nx, nu, len(obstacle_names), self.soft.n if self.soft else 0)
         self.version = 0
-        self._row_blocks: list[tuple[str, int, int]] = []
+        self.cost_version = 0  # counts the changes of the cost (goal, weights, load) only
         self.set_situation(situation)
         self.nlp, _, _, self.equality, self.ng_stage = self.transcribe(ca.SX)
-        self._update_bounds()
         self.objective = ca.Function("J", [self.nlp["x"], self.nlp["p"]], [self.nlp["f"]])
         H = ca.hessian(self.nlp["f"], self.nlp["x"])[0]  # constant in w: the cost is quadratic
         self.cost_hessian = ca.Function("H", [self.nlp["p"]], [H])
@@ -344,7 +458,7 @@ class OptimalControlProblem:
         if previous is not None and all(
             np.array_equal(getattr(previous, k), getattr(situation, k))
             for k in ("x_des", "Q_diag", "R_diag", "theta", "P_diag")
-        ):  # only obstacles, gamma or bounds changed: the goal's wrench and P stay
+        ):  # only obstacles, gamma or bounds changed: the goal's wrench, P and the cost stay
             self.version += 1
             self._update_bounds()
             return
@@ -367,6 +481,7 @@ class OptimalControlProblem:
         else:
             self.P = np.diag(situation.P_diag)
         self.version += 1
+        self.cost_version += 1
         self._update_bounds()
 
     def set_goal(self, pose: np.ndarray, q_des: np.ndarray | None = None) -> None:
@@ -412,8 +527,8 @@ class OptimalControlProblem:
 
     def set_parameters(self, **values: object) -> None:
         """Change entries of the situation by name (``Q_diag``, ``R_diag``, ``theta``, ``gamma``,
-        ``P_diag``) or of its limits (``u_max``, ``qdot_max``, ``q_lower``, ``q_upper``,
-        ``det_min``, ``theta_max``, ``backoff``)."""
+        ``P_diag``, ``slack_weight``, ``state_margin``) or of its limits (``u_max``, ``qdot_max``,
+        ``q_lower``, ``q_upper``, ``det_min``, ``theta_max``, ``backoff``)."""
         s = self.situation
         limit_keys = {k: values.pop(k) for k in list(values) if k in Limits.__dataclass_fields__}
         unknown = [k for k in values if k not in Situation.__dataclass_fields__ or k in ("limits",)]
@@ -422,7 +537,11 @@ class OptimalControlProblem:
                 f"unknown parameters {unknown}; choose from {sorted(Situation.__dataclass_fields__)} "
                 f"or the limits {sorted(Limits.__dataclass_fields__)}"
             )
-        values = {k: (np.asarray(v, float) if k != "gamma" else float(v)) for k, v in values.items()}
+        scalars = ("gamma", "slack_weight")
+        values = {
+            k: (v if v is None else float(v) if k in scalars else np.asarray(v, float))
+            for k, v in values.items()
+        }
         self.set_situation(replace(s, limits=s.limits.changed(**limit_keys), **values))
 
     def parameters(self, x0: np.ndarray) -> np.ndarray:
@@ -451,16 +570,59 @@ class OptimalControlProblem:
         )
 
     # ------------------------------------------------------------------ the NLP
-    def transcribe(self, sym: type = ca.SX) -> tuple[dict, np.ndarray, np.ndarray, list[bool], list[int]]:
-        """The NLP with ``sym`` (SX: every function inlined; MX: calls to F and the constraints).
+    def _stage_blocks(self, k: int) -> list[RowBlock]:
+        """The constraint rows of stage k in their order (the structure, no expressions).
 
-        Constraint order is stage-wise, ``[gap_0, c_0, gap_1, c_1, ..., gap_{N-1}, c_{N-1}, c_N]``
-        with ``gap_k = x_{k+1} - F(x_k, u_k)`` and ``c_k`` depending on ``(x_k, u_k)`` only:
-        ``x_0 - x(t_i)`` (k = 0) or the path constraints of x_k (k > 0), the torques, the path
-        constraints at the interior substeps, and the barrier rows
-        ``h(F(x_k, u_k)) - (1 - gamma) h(x_k)``. Returns
-        ``(nlp, lbg, ubg, equality, ng_stage)`` with ``ng_stage[k] = len(c_k)`` and the
-        current bounds.
+        Stage k < N: the gap, ``x_0 - x(t_i)`` (k = 0), the torques, then at every RK4
+        substep j = 1..substeps of the interval (j = substeps is the node x_{k+1}, predicted as
+        F(x_k, u_k)) the plain state rows and the barrier rows; the last stage ends with the
+        terminal set. Every row depends on (x_k, u_k) only; stage N has none.
+        """
+        if k == self.N:
+            return []
+        nx, cs, cfg = self.system.nx, self.state_set, self.config
+        substeps = cfg.rk_substeps
+        plain = [i for i in range(len(cs.kinds)) if not self._barrier[i]]
+        barrier = [i for i in range(len(cs.kinds)) if self._barrier[i]]
+        blocks = [RowBlock("zero", 0, [f"gap {k}"] * nx, ["gap"] * nx)]
+        if k == 0:
+            blocks.append(RowBlock("zero", 0, ["initial state"] * nx, ["initial"] * nx))
+        if self.torque_set is not None:
+            names = self.torque_set.names
+            blocks.append(
+                RowBlock(
+                    "torque", 0, [f"{n} at t+{k * self.h:.3g} s" for n in names], ["torque"] * len(names)
+                )
+            )
+        for j in range(1, substeps + 1):
+            at = f"at t+{(k + j / substeps) * self.h:.3g} s"
+            blocks.append(
+                RowBlock("node", j, [f"{cs.names[i]} {at}" for i in plain], [cs.kinds[i] for i in plain])
+            )
+            if barrier:
+                blocks.append(
+                    RowBlock(
+                        "barrier",
+                        j,
+                        [f"{cs.names[i]} (barrier) {at}" for i in barrier],
+                        [cs.kinds[i] for i in barrier],
+                    )
+                )
+        if k == self.N - 1 and cfg.terminal_alpha is not None:
+            blocks.append(RowBlock("terminal", 0, ["terminal set"], ["terminal"]))
+        return blocks
+
+    def transcribe(self, sym: type = ca.SX) -> tuple[dict, np.ndarray, np.ndarray, list[bool], list[int]]:
+        """The NLP with hard state constraints, with ``sym`` (SX: every function inlined; MX:
+        calls to F and the constraints).
+
+        Constraint order is stage-wise, ``[gap_0, c_0, gap_1, c_1, ..., gap_{N-1}, c_{N-1}]``
+        with ``gap_k = x_{k+1} - F(x_k, u_k)`` and ``c_k`` the rows of :meth:`_stage_blocks`,
+        functions of ``(x_k, u_k)`` only: the path constraints of the interval's substeps and
+        of the next node as predicted, and the barrier rows ``h(x_sub_j) - (1 - gamma_j) h(x_k)``
+        (``gamma_j = 1 - (1 - gamma)^(j / substeps)``). Returns
+        ``(nlp, lbg, ubg, equality, ng_stage)`` with ``ng_stage[k] = len(c_k)`` (0 for k = N)
+        and the current bounds.
         """
         nx, N, cfg = self.system.nx, self.N, self.config
         F = self.F if sym is ca.SX else rk4_step(self.system.f_param, self.h, cfg.rk_substeps, sym)
@@ -473,95 +635,109 @@ class OptimalControlProblem:
         theta, gamma = p[P_["theta"]], p[P_["gamma"]]
         Xs = [W[self.layout.x_index(k)] for k in range(N + 1)]
         Us = [W[self.layout.u_index(k)] for k in range(N)]
-        barrier = self._barrier
-        node_rows = np.nonzero(~barrier)[0].tolist()  # rows checked plainly at the nodes
-        idx = np.nonzero(barrier)[0].tolist()
+        plain = np.nonzero(~self._barrier)[0].tolist()
+        barrier = np.nonzero(self._barrier)[0].tolist()
         g_fn = self.state_set.function
-        rows: list[tuple] = []  # (expr, bound tag, stage or substep index)
-        ng_stage = []
-        J = 0
         substeps = cfg.rk_substeps
-        for k in range(N + 1):
-            start = len(rows)
-            if k < N:
-                x_next, x_sub = F(Xs[k], Us[k], theta)
-                rows.append((Xs[k + 1] - x_next, "zero", 0))
-                gap_rows = 1
-            else:
-                gap_rows = 0
-            env_k = P_.obstacle_env(p, k * self.h)
-            if k == 0:
-                rows.append((Xs[0] - x0, "zero", 0))
-            else:
-                rows.append((g_fn(Xs[k], env_k)[node_rows], "node", 0))
-            if k < N:
-                if self.torque_set is not None:
-                    rows.append((self.torque_set.function(Xs[k], Us[k]), "torque", 0))
-                h_now = g_fn(Xs[k], env_k)[idx] if idx else None
-                for j in range(substeps - 1):  # between the nodes
-                    env_j = P_.obstacle_env(p, (k + (j + 1) / substeps) * self.h)
-                    g_sub = g_fn(x_sub[:, j], env_j)
-                    rows.append((g_sub[node_rows], "node", 0))
-                    if idx:  # the barrier at the substep, with the decay of its fraction of h
-                        gamma_j = 1 - (1 - gamma) ** ((j + 1) / substeps)
-                        rows.append((g_sub[idx] - (1 - gamma_j) * h_now, "barrier", j + 1))
-                if idx:  # (h_{k+1} - lo) >= (1 - gamma) (h_k - lo)
-                    h_next = g_fn(x_next, P_.obstacle_env(p, (k + 1) * self.h))[idx]
-                    rows.append((h_next - (1 - gamma) * h_now, "barrier", substeps))
-                e, du = Xs[k] - xd, Us[k] - ur
-                J += self.h * (ca.dot(q_w, e * e) + ca.dot(r_w, du * du))
-            else:
-                eN = Xs[N] - xd
-                J += eN.T @ Pm @ eN
-                if cfg.terminal_alpha is not None:
-                    rows.append((eN.T @ Pm @ eN, "terminal", 0))
-            sizes = [r[0].shape[0] for r in rows[start:]]
-            ng_stage.append(sum(sizes[gap_rows:]))
-        self._row_blocks = [(tag, expr.shape[0], j) for expr, tag, j in rows]
-        g = ca.vertcat(*[r[0] for r in rows])
-        eq = [r[1] == "zero" for r in rows for _ in range(r[0].shape[0])]
+        rows, ng_stage, J = [], [], 0
+        for k in range(N):
+            x_next, x_sub = F(Xs[k], Us[k], theta)
+            states = [x_sub[:, j] for j in range(substeps - 1)] + [x_next]
+            h_now = g_fn(Xs[k], P_.obstacle_env(p, k * self.h))[barrier] if barrier else None
+            stage = []
+            for block in self._stage_blocks(k):
+                if block.tag == "zero":
+                    expr = Xs[k + 1] - x_next if block.kinds[0] == "gap" else Xs[0] - x0
+                elif block.tag == "torque":
+                    expr = self.torque_set.function(Xs[k], Us[k])
+                elif block.tag == "terminal":
+                    eN = x_next - xd
+                    expr = eN.T @ Pm @ eN
+                else:
+                    g_j = g_fn(states[block.j - 1], P_.obstacle_env(p, (k + block.j / substeps) * self.h))
+                    if block.tag == "node":
+                        expr = g_j[plain]
+                    else:  # the barrier over the fraction j / substeps of the interval
+                        gamma_j = 1 - (1 - gamma) ** (block.j / substeps)
+                        expr = g_j[barrier] - (1 - gamma_j) * h_now
+                stage.append(expr)
+            rows += stage
+            ng_stage.append(sum(e.shape[0] for e in stage[1:]))
+            e, du = Xs[k] - xd, Us[k] - ur
+            J += self.h * (ca.dot(q_w, e * e) + ca.dot(r_w, du * du))
+        ng_stage.append(0)
+        eN = Xs[N] - xd
+        J += eN.T @ Pm @ eN
+        g = ca.vertcat(*rows)
+        eq = [b.tag == "zero" for k in range(N) for b in self._stage_blocks(k) for _ in b.names]
         lbg, ubg = self._bounds()
         return {"x": W, "p": p_in, "f": J, "g": g}, lbg, ubg, eq, ng_stage
 
-    def _state_bounds(self, margin: float) -> tuple[np.ndarray, np.ndarray]:
-        """The state constraints' bounds in the current limits, tightened by ``margin``."""
-        return self.current_state_set.tightened(margin)
+    def soft_nlp(self, nlp: dict) -> dict:
+        """The softened NLP of a hard transcription (:meth:`transcribe`), stage-wise in
+        ``soft.layout``: ``min J + sum_i w_i s_i`` subject to ``g + E s`` within the same bounds,
+        ``s >= 0`` (:class:`SoftConstraints`; the weights ``w`` are the parameter
+        ``slack_weight``)."""
+        soft = self.soft
+        sym = type(nlp["x"])
+        W = sym.sym("w", soft.layout.nw)
+        hard = ca.Function("hard", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+        w_hard, s = W[soft.hard_index.tolist()], W[soft.slack_index.tolist()]
+        f, g = hard(w_hard, nlp["p"])
+        f = f + ca.dot(nlp["p"][self.params["slack_weight"]], s)
+        return {"x": W, "p": nlp["p"], "f": f, "g": g + ca.mtimes(soft.E, s)}
+
+    def _state_bounds(self, backoff: float) -> tuple[np.ndarray, np.ndarray]:
+        """The state constraints' bounds in the current limits, tightened by ``backoff`` (relative)
+        and by the situation's ``state_margin`` (absolute, capped at a quarter of the bound size)."""
+        cs = self.current_state_set
+        lo, hi = cs.tightened(backoff)
+        margin = self.situation.state_margin
+        if margin is not None:
+            bounds = np.abs(np.stack([cs.lower, cs.upper]))
+            bounds[~np.isfinite(bounds)] = 0.0
+            scale = bounds.max(axis=0)
+            margin = np.minimum(np.maximum(margin, 0.0), 0.25 * np.where(scale > 0, scale, 1.0))
+            lo, hi = lo + margin, hi - margin
+        return lo, hi
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(lbg, ubg) of the transcription's rows for the current situation."""
         s = self.situation
         s_lo, s_hi = self._state_bounds(s.limits.backoff)
         barrier = self._barrier
-        tau_lo, tau_hi = self.torque_lower, self.torque_upper
         substeps = self.config.rk_substeps
         lows, highs = [], []
-        for tag, size, j in self._row_blocks:
-            if tag == "zero":
-                lo, hi = np.zeros(size), np.zeros(size)
-            elif tag == "node":
-                lo, hi = s_lo[~barrier], s_hi[~barrier]
-            elif tag == "torque":
-                lo, hi = tau_lo, tau_hi
-            elif tag == "barrier":
-                gamma_j = 1 - (1 - s.gamma) ** (j / substeps)
-                lo, hi = gamma_j * s_lo[barrier], s_hi[barrier]
-            else:  # terminal set
-                lo, hi = np.array([-np.inf]), np.array([self.config.terminal_alpha])
-            lows.append(lo)
-            highs.append(hi)
+        for k in range(self.N):
+            for block in self._stage_blocks(k):
+                size = len(block.names)
+                if block.tag == "zero":
+                    lo, hi = np.zeros(size), np.zeros(size)
+                elif block.tag == "node":
+                    lo, hi = s_lo[~barrier], s_hi[~barrier]
+                elif block.tag == "torque":
+                    lo, hi = self.torque_lower, self.torque_upper
+                elif block.tag == "barrier":
+                    gamma_j = 1 - (1 - s.gamma) ** (block.j / substeps)
+                    lo, hi = gamma_j * s_lo[barrier], s_hi[barrier]
+                else:  # terminal set
+                    lo, hi = np.array([-np.inf]), np.array([self.config.terminal_alpha])
+                lows.append(lo)
+                highs.append(hi)
         return np.concatenate(lows), np.concatenate(highs)
 
     def _update_bounds(self) -> None:
         """The numbers that follow the situation: every bound, and the parameters but x0."""
-        self.p_situation = self._situation_parameters()
         # the state constraints with the bounds in force (untightened: what a result is audited by)
         self.current_state_set = self.state_set.with_limits(self.system, self.situation.limits)
         self.u_lower, self.u_upper, self.torque_lower, self.torque_upper = input_bounds(
             self.situation.limits, self.config.input_set
         )
-        if not self._row_blocks:  # before the transcription
-            return
         self.lbg, self.ubg = self._bounds()
+        weights = (
+            [] if self.soft is None else self.soft.weights(self.lbg, self.ubg, self.situation.slack_weight)
+        )
+        self.p_situation = np.concatenate([self._situation_parameters(), weights])
         u_lo, u_hi = self.u_lower, self.u_upper
         lbw, ubw = np.full(self.layout.nw, -np.inf), np.full(self.layout.nw, np.inf)
         for k in range(self.N):

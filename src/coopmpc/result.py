@@ -4,15 +4,17 @@ Arrays (K = 1 + S * record recorded points, S samples, N agents, B collision bod
 Z obstacles, C state constraint rows, T torque rows):
 ``t`` (K), ``x`` (K, nx), ``object_pose`` (K, 6), ``object_velocity`` (K, 6), ``q`` (K, n),
 ``ee_pose`` (K, N, 6), ``t_sample`` (S), ``u`` (S, nu), ``solve_time`` (S),
-``solver_status`` (S), ``fallback`` (S), ``iterations`` (S), ``x_des`` (S, nx, the goal in
-force), ``u_applied`` (S, nu, the input the plant got: ``u`` delayed), ``x_measured``
-(S, nx, what the controller saw), ``disturbance`` (S, 6, the wrench on the object),
+``solver_status`` (S), ``fallback`` (S, the controller braked), ``softened`` (S, the plan
+needed slack), ``slack`` (S, its largest slack relative to the bound), ``iterations`` (S),
+``x_des`` (S, nx, the goal in force), ``u_applied`` (S, nu, the input the plant got: ``u``
+delayed), ``x_measured`` (S, nx, what the controller saw), ``disturbance`` (S, 6, the wrench on the object),
 ``u_lower``/``u_upper`` (S, nu), ``torque``/``torque_lower``/``torque_upper`` (S, T),
 ``body_center`` (K, B, 3), ``body_shape`` (K, B, 3, 3), ``obstacle_center`` (K, Z, 3),
 ``obstacle_shape`` (K, Z, 3, 3), ``constraint``/``constraint_lower``/``constraint_upper``
 (K, C), ``det_JJt`` (K, N), ``qdot`` (K, n), ``grasp_residual`` (K, 7 N), and ``meta``, a
 JSON string (the scenario as built, solver, version, layout, constraint and pair names,
-wall time, completeness).
+wall time, completeness, and ``diagnosis``: for every softened or fallback sample its
+time, status, slack, most relaxed rows, nearest constraints and braking action).
 """
 
 from __future__ import annotations
@@ -51,6 +53,8 @@ PER_SAMPLE = (
     "solve_time",
     "solver_status",
     "fallback",
+    "softened",
+    "slack",
     "iterations",
     "x_des",
     "u_lower",
@@ -60,6 +64,8 @@ PER_SAMPLE = (
     "torque_upper",
 )
 ARRAYS = ("t", "t_sample", *PER_POINT, *PER_SAMPLE)
+#: Per-sample arrays that results of coopmpc 0.2 lack, with what they mean there.
+ADDED = {"softened": (bool, False), "slack": (float, 0.0)}
 
 
 @dataclass
@@ -109,10 +115,11 @@ def load_result(path: str | Path) -> Result:
         raise FileNotFoundError(f"no result at {path}: give a run folder or its result.npz")
     try:
         with np.load(path, allow_pickle=False) as data:
-            missing = [k for k in (*ARRAYS, "meta") if k not in data]
+            missing = [k for k in (*ARRAYS, "meta") if k not in data and k not in ADDED]
             if missing:
                 raise ResultError(f"{path} is not a coopmpc result: missing {missing}")
-            arrays = {k: data[k] for k in ARRAYS}
+            S = len(data["t_sample"])
+            arrays = {k: data[k] if k in data else np.full(S, ADDED[k][1], ADDED[k][0]) for k in ARRAYS}
             meta = json.loads(str(data["meta"]))
     except ResultError:
         raise

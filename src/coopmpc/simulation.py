@@ -230,6 +230,8 @@ class _Recorder:
             "solve_time": np.array([i.solve_time for i in infos], float),
             "solver_status": np.array([i.status for i in infos], dtype=str),
             "fallback": np.array([i.fallback for i in infos], bool),
+            "softened": np.array([i.softened for i in infos], bool),
+            "slack": np.array([i.slack for i in infos], float),
             "iterations": np.array([i.iterations for i in infos], int),
             "x_des": np.array(self.goal[:S], float).reshape(-1, sys_.nx),
             "x_measured": np.array([v[0] for v in self.plant_side[:S]], float).reshape(-1, sys_.nx),
@@ -254,8 +256,14 @@ class _Recorder:
             "qdot": qdot,
             "grasp_residual": residual,
         }
+        diagnosis = [
+            {"t": t_k, "sample": k, "kind": "fallback" if i.fallback else "softened", **i.diagnosis}
+            for k, (t_k, i) in enumerate(self.samples[:S])
+            if i.diagnosis
+        ]
         meta = {
             **self.meta,
+            "diagnosis": diagnosis,
             "complete": complete,
             "status": status,
             "wall_time": wall,

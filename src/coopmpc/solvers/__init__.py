@@ -19,7 +19,7 @@ from __future__ import annotations
 import difflib
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
@@ -30,7 +30,14 @@ from coopmpc.ocp import OptimalControlProblem
 
 @dataclass
 class Solution:
-    """The outcome of one solve."""
+    """The outcome of one solve.
+
+    ``success``: solved with every slack of the softened state constraints zero (within
+    the back-end's ``slack_tol``); ``softened``: solved, but only with some slack, the plan
+    then violates state constraints as little as the penalty allows; ``slack``: the slacks
+    at the solution relative to their rows' bounds (:class:`~coopmpc.ocp.SoftConstraints`;
+    empty for a hard OCP).
+    """
 
     w: np.ndarray
     lam_g: np.ndarray
@@ -39,6 +46,25 @@ class Solution:
     iterations: int
     solve_time: float
     objective: float
+    softened: bool = False
+    slack: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def max_slack(self) -> float:
+        """The largest relative slack (0 without slacks)."""
+        return float(np.max(self.slack, initial=0.0))
+
+
+def judged(
+    ocp: OptimalControlProblem, solved: bool, slack: np.ndarray | None, tol: float
+) -> tuple[bool, bool, np.ndarray]:
+    """(success, softened, relative slack) of a solve that ``solved`` the (softened) problem
+    with slacks ``slack`` (per slack of ``ocp.soft``, in its rows' units; None: all zero)."""
+    if ocp.soft is None:
+        return solved, False, np.zeros(0)
+    rel = np.zeros(ocp.soft.n) if slack is None else np.ravel(slack) / ocp.soft.scales(ocp.lbg, ocp.ubg)
+    soft = bool(np.max(rel, initial=0.0) > tol)
+    return solved and not soft, solved and soft, rel
 
 
 def compile_by_default() -> bool:
@@ -54,6 +80,9 @@ class BackendOptions(BaseModel):
     compile: bool = Field(
         default_factory=compile_by_default,
         description="generate and compile the solver's functions to C (cached); default from COOPMPC_COMPILE",
+    )
+    slack_tol: float = Field(
+        1e-6, gt=0, description="largest slack (relative to its bound) of a solve reported as a success"
     )
 
 

@@ -20,7 +20,7 @@ from pydantic import ConfigDict, model_validator
 
 from coopmpc.codegen import compile_function
 from coopmpc.ocp import OptimalControlProblem
-from coopmpc.solvers import BackendOptions, Solution, register
+from coopmpc.solvers import BackendOptions, Solution, judged, register
 
 IPOPT_DEFAULTS: dict[str, Any] = {
     "ipopt.print_level": 0,
@@ -109,12 +109,14 @@ class NlpsolBackend:
     def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
         self.ocp = ocp
         checked = self.Options.model_validate(options)
-        compile_code = checked.compile
+        compile_code, self.slack_tol = checked.compile, checked.slack_tol
         options = dict(checked.model_extra or {})
         self.options = {**self.defaults, **self.plugin_options(ocp), **options}
         if time_limit is not None:
             self.options.update(self.time_limit_option(time_limit))
         nlp, _, _, _, _ = ocp.transcribe(ca.MX)
+        if ocp.soft is not None:
+            nlp = ocp.soft_nlp(nlp)
         solver = ca.nlpsol("ocp", self.plugin, nlp, self.options)
         if compile_code:  # nlpsol's function cache, prepopulated with the compiled oracles
             cache = {name: compile_function(solver.get_function(name)) for name in self.oracles}
@@ -131,9 +133,15 @@ class NlpsolBackend:
         return {}
 
     def solve(self, x0: np.ndarray, w_guess: np.ndarray, lam_guess: np.ndarray | None) -> Solution:
-        """One solve to convergence from the warm start."""
-        ocp = self.ocp
-        args = dict(x0=w_guess, p=ocp.parameters(x0), lbx=ocp.lbw, ubx=ocp.ubw, lbg=ocp.lbg, ubg=ocp.ubg)
+        """One solve to convergence from the warm start (of the softened problem if the OCP has
+        slacks: the slacks start at zero)."""
+        ocp, soft = self.ocp, self.ocp.soft
+        w0, lbx, ubx = w_guess, ocp.lbw, ocp.ubw
+        if soft is not None:
+            w0 = soft.embed(w_guess)
+            lbx = soft.embed(ocp.lbw)  # slacks >= 0
+            ubx = soft.embed(ocp.ubw, np.full(soft.n, np.inf))
+        args = dict(x0=w0, p=ocp.parameters(x0), lbx=lbx, ubx=ubx, lbg=ocp.lbg, ubg=ocp.ubg)
         if lam_guess is not None:
             args["lam_g0"] = lam_guess
         start = time.perf_counter()
@@ -152,14 +160,21 @@ class NlpsolBackend:
         elapsed = time.perf_counter() - start
         stats = self.solver.stats()
         w = np.array(out["x"]).ravel()
+        slack = None
+        if soft is not None:
+            w, slack = w[soft.hard_index], w[soft.slack_index]
+        solved = bool(stats["success"]) and bool(np.all(np.isfinite(w)))
+        success, softened, rel = judged(ocp, solved, slack, self.slack_tol)
         return Solution(
             w=w,
             lam_g=np.array(out["lam_g"]).ravel(),
-            success=bool(stats["success"]) and bool(np.all(np.isfinite(w))),
+            success=success,
             status=str(stats["return_status"]),
             iterations=int(stats.get("iter_count", 0)),
             solve_time=elapsed,
             objective=float(out["f"]),
+            softened=softened,
+            slack=rel,
         )
 
 

@@ -36,6 +36,7 @@ import os
 import sys
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
 import casadi as ca
@@ -44,7 +45,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from coopmpc.codegen import compile_function
 from coopmpc.ocp import OptimalControlProblem
-from coopmpc.solvers import BackendOptions, Solution, register
+from coopmpc.solvers import BackendOptions, Solution, judged, register
 
 
 class HpipmOptions(BaseModel):
@@ -140,7 +141,7 @@ class GaussNewtonQP:
             lin, res = compile_function(lin), compile_function(res)
         self.lin, self.res = lin, res
         self.eye = ca.DM.eye(ocp.layout.nw)
-        self._version = -1
+        self._version = self._cost_version = -1
         self.refresh()
         _, A, _ = lin(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des))
         N, nx, nu = ocp.N, ocp.system.nx, ocp.system.nu
@@ -160,6 +161,26 @@ class GaussNewtonQP:
         self.x0_rows = slice(nx, 2 * nx)  # g = [gap_0, x_0 - x(t_i), ...]
         self.not_x0 = np.ones(ocp.layout.nw, bool)  # the entries of w other than x_0
         self.not_x0[ocp.layout.x_index(0)] = False
+        self.soft_qp = None
+        soft = ocp.soft
+        if soft is not None:  # the softened QP (slacks as inputs of their stage), for when the hard one fails
+            nw = ocp.layout.nw
+            nws = soft.layout.nw
+            self.embedding = ca.DM(
+                ca.Sparsity.triplet(nw, nws, list(range(nw)), soft.hard_index.tolist()), 1.0
+            )
+            slacks = soft.slack_index.tolist()
+            self.embedding_slacks = ca.DM(ca.Sparsity.triplet(soft.n, nws, list(range(soft.n)), slacks), 1.0)
+            self.slack_eye = ca.DM(ca.Sparsity.triplet(nws, nws, slacks, slacks), 1.0)
+            A_soft = self.soft_matrix(A)
+            H_soft = self.soft_hessian(self.H)
+            with _silenced_stdout():
+                self.soft_qp = ca.conic(
+                    "soft_ocp_qp",
+                    "hpipm",
+                    {"h": H_soft.sparsity(), "a": A_soft.sparsity()},
+                    {**qp_opts, "nu": [nu + n for n in soft.layout.ns] + [0]},
+                )
 
     def refresh(self) -> None:
         """Take the OCP's current situation: the cost Hessian (weights, terminal weight) and the
@@ -167,13 +188,24 @@ class GaussNewtonQP:
         ocp = self.ocp
         if ocp.version == self._version:
             return
-        # the Hessian of the quadratic cost; P is only semidefinite (zero on the redundant q
-        # block of x_N): regularised in :meth:`hessian` (the sum keeps the stage-wise sparsity)
-        self.H_cost = ocp.cost_hessian(ocp.parameters(ocp.x_des))
-        self.H = self.hessian(self.regularization)
+        if ocp.cost_version != self._cost_version:
+            # the Hessian of the quadratic cost; P is only semidefinite (zero on the redundant q
+            # block of x_N): regularised in :meth:`hessian` (the sum keeps the stage-wise sparsity)
+            self.H_cost = ocp.cost_hessian(ocp.parameters(ocp.x_des))
+            self.H = self.hessian(self.regularization)
+            self._cost_version = ocp.cost_version
         self.lbg, self.ubg = ocp.lbg, ocp.ubg
         self.first_lower, self.first_upper = ocp.interval_bounds(self.margin * ocp.situation.limits.backoff)
         self._version = ocp.version
+
+    def soft_matrix(self, A: ca.DM) -> ca.DM:
+        """The constraint Jacobian of the softened QP: A in the soft layout, plus E on the slacks."""
+        return ca.mtimes(A, self.embedding) + self.ocp.soft.E @ self.embedding_slacks
+
+    def soft_hessian(self, H: ca.DM) -> ca.DM:
+        """The Hessian of the softened QP: H in the soft layout, the regularisation on the slacks."""
+        reg = self.regularization if self.regularization > 0 else 1e-8
+        return ca.mtimes([self.embedding.T, H, self.embedding]) + reg * self.slack_eye
 
     def hessian(self, regularization: float) -> ca.DM:
         """The QP Hessian: the cost's (Gauss-Newton) plus ``regularization`` times the identity."""
@@ -212,29 +244,64 @@ class GaussNewtonQP:
         return float(max(np.max(np.abs(stationarity), initial=0.0), np.max(comp, initial=0.0))) / scale
 
     def step(
-        self, w: np.ndarray, g: np.ndarray, A: ca.DM, grad: ca.DM, H: ca.DM | None = None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool, str]:
-        """QP step d from w (linearised as g, A, grad; Hessian H, default :attr:`H`);
-        returns (d, lam_g, lam_x, success, status)."""
+        self,
+        w: np.ndarray,
+        g: np.ndarray,
+        A: ca.DM,
+        grad: ca.DM,
+        H: ca.DM | None = None,
+        soft: bool = False,
+    ) -> QpStep:
+        """QP step d from w (linearised as g, A, grad; Hessian H, default :attr:`H`); with
+        ``soft`` the softened QP (the state rows relaxed by slacks, penalised by the OCP's
+        weights; the slacks in the result)."""
         ocp = self.ocp
+        H = self.H if H is None else H
         if not (np.all(np.isfinite(g)) and np.all(np.isfinite(np.array(grad)))):
-            return np.zeros_like(w), np.zeros(len(g)), np.zeros_like(w), False, "non-finite linearisation"
+            return QpStep.failed(w, len(g), "non-finite linearisation")
         lba, uba = self.lbg - g, self.ubg - g
         lbx, ubx = ocp.lbw - w, ocp.ubw - w
         # the initial state as a bound on x_0 (HPIPM's own form) rather than as constraint rows
         x0 = ocp.layout.x_index(0)
         lbx[x0] = ubx[x0] = -g[self.x0_rows]
         lba[self.x0_rows], uba[self.x0_rows] = -np.inf, np.inf
+        qp, grad_qp = self.qp, grad
+        if soft:
+            sc = ocp.soft
+            qp, H, A = self.soft_qp, self.soft_hessian(H), self.soft_matrix(A)
+            weights = ocp.p_situation[-sc.n :]
+            grad_qp = sc.embed(np.array(grad).ravel(), weights)
+            lbx, ubx = sc.embed(lbx), sc.embed(ubx, np.full(sc.n, np.inf))
         try:
-            sol = self.qp(h=self.H if H is None else H, g=grad, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+            sol = qp(h=H, g=grad_qp, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
         except RuntimeError as e:  # HPIPM errors come as exceptions; a failed solve, not a crash
-            status = f"QP error: {str(e).splitlines()[-1][:80]}"
-            return np.zeros_like(w), np.zeros(len(g)), np.zeros_like(w), False, status
-        st = self.qp.stats()
+            return QpStep.failed(w, len(g), f"QP error: {str(e).splitlines()[-1][:80]}")
+        st = qp.stats()
         d = np.array(sol["x"]).ravel()
+        lam_x = np.array(sol["lam_x"]).ravel()
+        slack = None
+        if soft:
+            d, slack, lam_x = d[ocp.soft.hard_index], d[ocp.soft.slack_index], lam_x[ocp.soft.hard_index]
         ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(d)))
-        lam_g, lam_x = np.array(sol["lam_a"]).ravel(), np.array(sol["lam_x"]).ravel()
-        return d, lam_g, lam_x, ok, str(st.get("return_status", ""))
+        return QpStep(d, np.array(sol["lam_a"]).ravel(), lam_x, ok, str(st.get("return_status", "")), slack)
+
+
+@dataclass
+class QpStep:
+    """One QP's outcome: the step d, the multipliers, success, HPIPM's status, and for the
+    softened QP its slacks (None for the hard one)."""
+
+    d: np.ndarray
+    lam_g: np.ndarray
+    lam_x: np.ndarray
+    ok: bool
+    status: str
+    slack: np.ndarray | None = None
+
+    @classmethod
+    def failed(cls, w: np.ndarray, ng: int, status: str) -> QpStep:
+        """A step that did not happen."""
+        return cls(np.zeros_like(w), np.zeros(ng), np.zeros_like(w), False, status)
 
 
 class _SqpBase:
@@ -251,6 +318,37 @@ class _SqpBase:
         self.time_limit = time_limit
         self.gn = GaussNewtonQP(ocp, merged)
 
+    def merit_violation(self, g: np.ndarray, mu: float, elastic: bool) -> float:
+        """The violation term of the l1 merit function: ``mu |violation|_1``, with the state rows
+        weighted by their slack weights instead in elastic mode (the softened problem's cost)."""
+        gn = self.gn
+        excess = _excess(g, gn.lbg, gn.ubg)
+        if not elastic:
+            return mu * float(np.sum(excess))
+        sc = self.ocp.soft
+        hard = np.ones(len(g), bool)
+        hard[sc.rows] = False
+        weights = self.ocp.p_situation[-sc.n :]
+        return mu * float(np.sum(excess[hard])) + float(np.dot(weights, sc.minimal(g, gn.lbg, gn.ubg)))
+
+    def outcome(
+        self,
+        w: np.ndarray,
+        lam: np.ndarray,
+        solved: bool,
+        status: str,
+        steps: int,
+        start: float,
+        J: float,
+        slack: np.ndarray | None,
+    ) -> Solution:
+        """The Solution of an iterate, judged by its slacks (see :func:`~coopmpc.solvers.judged`)."""
+        success, softened, rel = judged(self.ocp, solved, slack, self.options["slack_tol"])
+        if softened:
+            worst = int(np.argmax(rel))
+            status = f"{status}; softened: {self.ocp.soft.names[worst]} by {rel[worst]:.2g}"
+        return Solution(w, lam, success, status, steps, time.perf_counter() - start, J, softened, rel)
+
     def converge(self, x0: np.ndarray, w: np.ndarray, start: float) -> Solution:
         """Full SQP with an l1-merit backtracking line search, to a KKT point.
 
@@ -263,6 +361,12 @@ class _SqpBase:
         therefore ``H_cost + r I`` with r multiplied by 10 after a rejected full step (up to
         ``regularization_max``) and divided by 10 after an accepted one (down to
         ``regularization``), a trust region in effect.
+
+        Elastic mode: once a QP fails (an infeasible linearisation) and the OCP has slacks,
+        the iteration goes on with the softened QP, and the merit function weights the state
+        rows by their slack weights (the softened problem's exact penalty); it converges when
+        the step is below ``tol_step`` with the equalities met, and the iterate's remaining
+        violation of the state rows is its slack.
         """
         gn, ocp, opt = self.gn, self.ocp, self.options
         gn.refresh()
@@ -272,30 +376,39 @@ class _SqpBase:
         reg = opt["regularization"]
         status = "max_iter"
         qps = 0
+        elastic = False
         J = float(ocp.objective(w, p))  # the cost at the current iterate, kept from the line search
+        g_new = None
         for _ in range(opt["max_iter"]):
             g, A, grad = gn.lin(w, p)
             g = np.array(g).ravel()
             if (
                 qps
+                and not elastic
                 and gn.violation(g) < opt["tol_violation"]
                 and gn.kkt_residual(w, g, A, grad, lam_g, lam_x) < opt["tol_kkt"]
             ):
                 status = "converged"
                 break
-            d, lam_qp, lam_x_qp, ok, qp_status = gn.step(w, g, A, grad, gn.hessian(reg))
+            qp = gn.step(w, g, A, grad, gn.hessian(reg), soft=elastic)
             qps += 1
-            if not ok:
+            if not qp.ok and not elastic and ocp.soft is not None:
+                elastic = True
+                qp = gn.step(w, g, A, grad, gn.hessian(reg), soft=True)
+                qps += 1
+            if not qp.ok:
                 return Solution(
-                    w, lam_g, False, f"QP failed: {qp_status}", qps, time.perf_counter() - start, np.nan
+                    w, lam_g, False, f"QP failed: {qp.status}", qps, time.perf_counter() - start, np.nan
                 )
-            mu = max(mu, 1.1 * float(np.max(np.abs(lam_qp), initial=0.0)))
-            phi0 = J + mu * gn.l1_violation(g)
-            slope = float(np.dot(np.array(grad).ravel(), d)) - mu * gn.l1_violation(g)
+            d = qp.d
+            mu = max(mu, 1.1 * float(np.max(np.abs(qp.lam_g), initial=0.0)))
+            phi0 = J + self.merit_violation(g, mu, elastic)
+            slope = float(np.dot(np.array(grad).ravel(), d)) - self.merit_violation(g, mu, elastic)
             alpha = 1.0
             while True:
                 g_new, J_new, _ = gn.res(w + alpha * d, p)
-                phi = float(J_new) + mu * gn.l1_violation(np.array(g_new).ravel())
+                g_new = np.array(g_new).ravel()
+                phi = float(J_new) + self.merit_violation(g_new, mu, elastic)
                 if phi <= phi0 + 1e-4 * alpha * min(slope, 0.0) or alpha < 1e-4:
                     break
                 alpha *= 0.5
@@ -305,17 +418,21 @@ class _SqpBase:
                 if alpha == 1.0
                 else min(10 * reg, opt["regularization_max"])
             )
-            lam_g, lam_x = lam_g + alpha * (lam_qp - lam_g), lam_x + alpha * (lam_x_qp - lam_x)
-            if (
-                np.max(np.abs(d)) < opt["tol_step"]
-                and gn.violation(np.array(g_new).ravel()) < opt["tol_violation"]
-            ):
+            lam_g, lam_x = lam_g + alpha * (qp.lam_g - lam_g), lam_x + alpha * (qp.lam_x - lam_x)
+            excess = _excess(g_new, gn.lbg, gn.ubg)
+            if elastic:  # the state rows may keep their slack
+                excess[ocp.soft.rows] = 0.0
+            feasible = float(np.max(excess, initial=0.0)) < opt["tol_violation"]
+            if np.max(np.abs(d)) < opt["tol_step"] and feasible:
                 status = "converged"
                 break
             if self.time_limit is not None and time.perf_counter() - start > self.time_limit:
                 status = "time limit"
                 break
-        return Solution(w, lam_g, status == "converged", status, qps, time.perf_counter() - start, J)
+        slack = None
+        if elastic and g_new is not None:
+            slack = ocp.soft.minimal(g_new, gn.lbg, gn.ubg)
+        return self.outcome(w, lam_g, status == "converged", status, qps, start, J, slack)
 
 
 @register("sqp")
@@ -357,35 +474,47 @@ class RtiBackend(_SqpBase):
         g, A, grad = gn.lin(w, p)
         g = np.array(g).ravel()
         prep = time.perf_counter()
-        # feedback: the QP with the measured state
+        # feedback: the QP with the measured state; the softened QP if the hard one fails
         g[gn.x0_rows] = w[ocp.layout.x_index(0)] - x0
-        d, lam, _, ok, qp_status = gn.step(w, g, A, grad)
+        soft = False
+        qp = gn.step(w, g, A, grad)
+        if not qp.ok and ocp.soft is not None:
+            soft = True
+            qp = gn.step(w, g, A, grad, soft=True)
         done = time.perf_counter()
         self.last_preparation_time, self.last_feedback_time = prep - start, done - prep
         steps = 1
-        while ok:
-            w = w + d
+        while qp.ok:
+            w = w + qp.d
             g_new, J, c = gn.res(w, p)
+            g_new = np.array(g_new).ravel()
             viol_first = _violation(np.array(c).ravel(), gn.first_lower, gn.first_upper)
             if steps > opt["max_corrections"] or viol_first == 0.0:
                 break
             # the first interval, which the plant runs next, is inadmissible on the model: correct
             g, A, grad = gn.lin(w, p)
-            d, lam, _, ok, qp_status = gn.step(w, np.array(g).ravel(), A, grad)
+            g = np.array(g).ravel()
+            qp = gn.step(w, g, A, grad, soft=soft)
+            if not qp.ok and not soft and ocp.soft is not None:
+                soft = True
+                qp = gn.step(w, g, A, grad, soft=True)
             steps += 1
-        if not ok:
+        if not qp.ok:
             elapsed = time.perf_counter() - start
-            return Solution(w, lam, False, f"QP failed: {qp_status}", steps, elapsed, np.nan)
-        viol = gn.violation(np.array(g_new).ravel())
-        elapsed = time.perf_counter() - start
-        if viol > opt["violation_tol"] or viol_first > 0.0:
-            return Solution(
-                w,
-                lam,
-                False,
-                f"iterate violates constraints by {viol:.2e} (first interval {viol_first:.2e})",
-                steps,
-                elapsed,
-                float(J),
-            )
-        return Solution(w, lam, True, f"rti step (violation {viol:.1e})", steps, elapsed, float(J))
+            return Solution(w, qp.lam_g, False, f"QP failed: {qp.status}", steps, elapsed, np.nan)
+        viol = gn.violation(g_new)
+        status = f"rti step (violation {viol:.1e})"
+        if viol > opt["violation_tol"]:
+            elapsed = time.perf_counter() - start
+            status = f"iterate violates constraints by {viol:.2e} (first interval {viol_first:.2e})"
+            return Solution(w, qp.lam_g, False, status, steps, elapsed, float(J))
+        if viol_first > 0.0 and ocp.soft is None:
+            elapsed = time.perf_counter() - start
+            status = f"first interval violates constraints by {viol_first:.2e}"
+            return Solution(w, qp.lam_g, False, status, steps, elapsed, float(J))
+        slack = None
+        if soft or viol_first > 0.0:  # the plan holds its state rows only with this slack
+            slack = ocp.soft.minimal(g_new, gn.lbg, gn.ubg)
+            if viol_first > 0.0:
+                status += f"; first interval violates constraints by {viol_first:.2e}"
+        return self.outcome(w, qp.lam_g, True, status, steps, start, float(J), slack)
