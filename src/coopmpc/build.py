@@ -59,6 +59,7 @@ class Problem:
     time_limit: float | None
     data: dict[str, Any] = field(repr=False)
     plant: PlantModel = field(default_factory=PlantModel)
+    error_margin: tuple[float, int] = (1.5, 50)  # the controller's PredictionErrorMargin
 
     def ocp(self) -> OptimalControlProblem:
         """A new optimal control problem of this problem (its own copy of the situation)."""
@@ -261,6 +262,7 @@ def build(scenario: Scenario) -> Problem:
         obstacle_center=np.array([o.center for o in obstacles], float).reshape(-1, 3),
         obstacle_velocity=np.array([o.velocity for o in obstacles], float).reshape(-1, 3),
         obstacle_shape=np.array([o.shape for o in obstacles], float).reshape(-1, 3, 3),
+        slack_weight=ctrl.slack_weight,
     )
     config = OcpConfig(
         h=ctrl.h,
@@ -273,6 +275,7 @@ def build(scenario: Scenario) -> Problem:
         input_cost=w.input_cost,
         terminal_alpha=w.terminal_alpha,
         parametric=ctrl.parametric,
+        soft=ctrl.soft_constraints,
     )
     data = scenario.model_dump(mode="json")
     for i, agent in enumerate(data["agents"]):
@@ -293,6 +296,7 @@ def build(scenario: Scenario) -> Problem:
         time_limit=ctrl.time_limit,
         data=data,
         plant=plant_model(scenario, system),
+        error_margin=(ctrl.error_margin.factor, ctrl.error_margin.window),
     )
     check_physics(problem)
     interrupts.check()  # a signal CasADi swallowed in its symbolic work stops the build here

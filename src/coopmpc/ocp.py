@@ -224,12 +224,15 @@ class SoftConstraints:
 
     Every state-constraint row of the transcription (the plain rows, the barrier rows and
     the terminal set; not the gaps, the initial state or the torques: inputs stay hard)
-    gets a slack ``s >= 0`` per side it can be violated on: ``g + E s`` must lie within the
-    row's bounds, ``E`` holding +1 for a lower and -1 for an upper slack. The cost adds
-    ``sum_i w_i s_i`` with ``w_i = rho / scale_i`` (``scale_i`` the largest finite bound of the
-    row, 1 if none: a relative violation costs rho). This is an exact penalty: when the hard
-    problem is feasible and every multiplier is below its weight, its solution is the soft
-    problem's with s = 0 (Fletcher, Practical Methods of Optimization, 12.3).
+    gets a slack ``s >= 0`` per side it can be violated on, relative to the row's size:
+    ``g + E diag(scale) s`` must lie within the row's bounds, ``E`` holding +1 for a lower and
+    -1 for an upper slack and ``scale_i`` the largest finite bound of the row (1 if none; the
+    runtime parameter ``slack_scale``). The cost adds ``rho sum_i s_i`` (``slack_weight``): a
+    violation of 1 % of a bound costs ``rho / 100`` whatever its units, and the penalty's
+    gradient is the same for every row (which keeps the NLP well scaled). This is an exact
+    penalty: when the hard problem is feasible and every multiplier (relative to its row's
+    scale) is below rho, its solution is the soft problem's with s = 0 (Fletcher, Practical
+    Methods of Optimization, 12.3).
 
     Slacks sit stage-wise after u_k (:attr:`layout`), so the softened QP keeps the OCP
     structure. ``hard_index`` / ``slack_index`` locate the hard w and the slacks in it.
@@ -275,16 +278,13 @@ class SoftConstraints:
         scale = bounds.max(axis=0)
         return np.where(scale > 0, scale, 1.0)
 
-    def weights(self, lbg: np.ndarray, ubg: np.ndarray, rho: float) -> np.ndarray:
-        """The penalty weights w_i = rho / scale_i."""
-        return rho / self.scales(lbg, ubg)
-
     def minimal(self, g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray) -> np.ndarray:
-        """The smallest slacks that make hard rows g admissible (the violations, per side)."""
+        """The smallest (relative) slacks that make hard rows g admissible: the violations per
+        side over the rows' scales."""
         g = np.ravel(g)[self.rows]
         lower = np.maximum(lbg[self.rows] - g, 0.0)
         upper = np.maximum(g - ubg[self.rows], 0.0)
-        return np.where(self.signs > 0, lower, upper)
+        return np.where(self.signs > 0, lower, upper) / self.scales(lbg, ubg)
 
     def embed(self, w: np.ndarray, s: np.ndarray | None = None) -> np.ndarray:
         """The soft w of a hard w and slacks (default zero)."""
@@ -364,7 +364,8 @@ class ParameterLayout:
             "theta": len(OBJECT_PARAMETERS),
             "gamma": 1,
             "obstacles": (OBSTACLE_ENV + 3) * n_obstacles,  # centre, velocity, inverse shape
-            "slack_weight": n_slacks,  # the penalty weight of every slack
+            "slack_scale": n_slacks,  # the size of each slack's row
+            "slack_weight": 1,  # rho
         }
         self.slices: dict[str, slice] = {}
         start = 0
@@ -675,17 +676,19 @@ class OptimalControlProblem:
 
     def soft_nlp(self, nlp: dict) -> dict:
         """The softened NLP of a hard transcription (:meth:`transcribe`), stage-wise in
-        ``soft.layout``: ``min J + sum_i w_i s_i`` subject to ``g + E s`` within the same bounds,
+        ``soft.layout``: ``min J + rho sum_i s_i`` subject to ``g + E diag(scale) s`` within the
+        same bounds,
         ``s >= 0`` (:class:`SoftConstraints`; the weights ``w`` are the parameter
-        ``slack_weight``)."""
+        ``slack_weight``, the scales ``slack_scale``)."""
         soft = self.soft
         sym = type(nlp["x"])
         W = sym.sym("w", soft.layout.nw)
         hard = ca.Function("hard", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
         w_hard, s = W[soft.hard_index.tolist()], W[soft.slack_index.tolist()]
         f, g = hard(w_hard, nlp["p"])
-        f = f + ca.dot(nlp["p"][self.params["slack_weight"]], s)
-        return {"x": W, "p": nlp["p"], "f": f, "g": g + ca.mtimes(soft.E, s)}
+        p = nlp["p"]
+        f = f + p[self.params["slack_weight"]] * ca.sum1(s)
+        return {"x": W, "p": p, "f": f, "g": g + ca.mtimes(soft.E, p[self.params["slack_scale"]] * s)}
 
     def _state_bounds(self, backoff: float) -> tuple[np.ndarray, np.ndarray]:
         """The state constraints' bounds in the current limits, tightened by ``backoff`` (relative)
@@ -734,10 +737,10 @@ class OptimalControlProblem:
             self.situation.limits, self.config.input_set
         )
         self.lbg, self.ubg = self._bounds()
-        weights = (
-            [] if self.soft is None else self.soft.weights(self.lbg, self.ubg, self.situation.slack_weight)
+        self.slack_scale = np.zeros(0) if self.soft is None else self.soft.scales(self.lbg, self.ubg)
+        self.p_situation = np.concatenate(
+            [self._situation_parameters(), self.slack_scale, [self.situation.slack_weight]]
         )
-        self.p_situation = np.concatenate([self._situation_parameters(), weights])
         u_lo, u_hi = self.u_lower, self.u_upper
         lbw, ubw = np.full(self.layout.nw, -np.inf), np.full(self.layout.nw, np.inf)
         for k in range(self.N):

@@ -312,6 +312,14 @@ MAX_INTERVALS = 1000  # shooting intervals of one horizon
 MAX_SAMPLES = 10_000_000  # samples of one closed loop
 
 
+class ErrorMarginSpec(Strict):
+    """Tightening of the state constraints by the model's observed one-step prediction error:
+    ``factor`` times its largest value over the last ``window`` samples (factor 0: off)."""
+
+    factor: float = Field(1.5, ge=0, le=100)
+    window: int = Field(50, ge=1, le=100_000)
+
+
 class ControllerSpec(Strict):
     """Sampled-data NMPC settings."""
 
@@ -343,6 +351,15 @@ class ControllerSpec(Strict):
         description="the situation (goal, obstacles, load, weights) as runtime parameters of the generated "
         "code; false compiles it in as constants (one compile per situation)",
     )
+    soft_constraints: bool = Field(
+        True,
+        description="slack variables with an exact l1 penalty on the state constraints (the OCP stays "
+        "solvable when the plant leaves the prediction); false: hard state constraints only",
+    )
+    slack_weight: float = Field(
+        1e4, gt=0, le=LARGEST, description="penalty per unit of violation relative to the bound"
+    )
+    error_margin: ErrorMarginSpec = Field(default_factory=lambda: ErrorMarginSpec())
 
     @model_validator(mode="after")
     def _horizon_multiple(self) -> ControllerSpec:

@@ -64,10 +64,22 @@ class PlantModel:
         return w
 
 
+class PlantStalled(RuntimeError):
+    """The plant's integration stalled (its steps shrank to nothing): the state ``x`` at time
+    ``t`` where it was last reached is usually at a singular configuration."""
+
+    def __init__(self, message: str, t: float, x: np.ndarray) -> None:
+        super().__init__(message)
+        self.t, self.x = t, x
+
+
 class Plant:
     """The true system: ``step(x, u, t0, h)`` integrates over one sampling period.
 
     ``theta``: the object's true inertial parameters (default: the model's nominal ones).
+    A sampling period normally takes some 30 evaluations of f; one that needs more than
+    ``max_evaluations`` or ``max_seconds`` of wall time has stalled (:class:`PlantStalled`),
+    which is detected within seconds instead of after a long fruitless integration.
     """
 
     def __init__(
@@ -76,25 +88,31 @@ class Plant:
         rtol: float = 1e-10,
         atol: float = 1e-10,
         record: int = 10,
-        max_evaluations: int = 200_000,
+        max_evaluations: int = 20_000,
         theta: np.ndarray | None = None,
+        max_seconds: float = 10.0,
     ) -> None:
         self.f = system.f_param
         self.theta = np.array(system.theta_nominal if theta is None else theta, float)  # its own copy
         self.rtol, self.atol, self.record = rtol, atol, record
-        self.max_evaluations = max_evaluations
+        self.max_evaluations, self.max_seconds = max_evaluations, max_seconds
 
     def step(self, x: np.ndarray, u: np.ndarray, t0: float, h: float) -> tuple[np.ndarray, np.ndarray]:
         """(t, x) at ``record`` points in (t0, t0 + h], the last at t0 + h."""
         f, theta = self.f, self.theta
         calls = [0]
+        start = time.perf_counter()
 
-        def rhs(_t: float, y: np.ndarray) -> np.ndarray:
+        def rhs(t: float, y: np.ndarray) -> np.ndarray:
             calls[0] += 1
-            if calls[0] > self.max_evaluations:
-                raise RuntimeError(
-                    f"plant integration from t = {t0:.3f} s needed more than {self.max_evaluations} steps "
-                    "(is the system at a singular configuration?)"
+            if calls[0] > self.max_evaluations or (
+                calls[0] % 256 == 0 and time.perf_counter() - start > self.max_seconds
+            ):
+                raise PlantStalled(
+                    f"plant integration stalled at t = {t:.4f} s ({calls[0]} evaluations of f in "
+                    f"{time.perf_counter() - start:.1f} s for the sample from t = {t0:.2f} s)",
+                    t,
+                    y.copy(),
                 )
             return np.asarray(f(y, u, theta)).ravel()
 
@@ -329,7 +347,7 @@ def _run(
     # the scenario's options are its own solver's; another back-end takes only those given here
     base_options = problem.solver_options if solver == problem.solver else {}
     backend = make_backend(solver, ocp, {**base_options, **(solver_options or {})}, problem.time_limit)
-    controller = Controller(ocp, backend)
+    controller = Controller(ocp, backend, problem.error_margin)
     interrupts.check()  # a signal CasADi swallowed while building (an nlpsol's set-up) stops here
     truth = problem.plant
     plant = Plant(system, theta=problem.situation.theta if truth.theta is None else truth.theta)
@@ -405,6 +423,12 @@ def _run(
         signum = e.signum if isinstance(e, interrupts.Interrupted) else interrupts.received()
         if signum is not None:
             meta["signal"] = interrupts.Interrupted(signum).name
+    except PlantStalled as e:  # say where: the constraints nearest their bounds when it stalled
+        env = obstacle_env(world.centers(e.t), world.shape)
+        nearest = ocp.current_state_set.nearest(ocp.current_state_set(e.x, env))
+        status = f"failed: {e}; nearest constraints: " + ", ".join(
+            f"{name} ({100 * margin:.2g} % of its bound)" for name, margin in nearest
+        )
     except Exception as e:  # noqa: BLE001 - any failure must still leave a result
         status = f"failed: {type(e).__name__}: {e}"
     with interrupts.deferred():  # written whole, even when a signal arrives now

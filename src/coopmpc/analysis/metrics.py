@@ -41,6 +41,9 @@ class Metrics:
     violation_points: int
     max_grasp_residual: float
     fallbacks: int
+    softened: int
+    max_slack: float
+    first_failure: str | None
     solve_time_median: float
     solve_time_p95: float
     solve_time_max: float
@@ -105,6 +108,26 @@ def clearances(result: Result) -> dict[str, np.ndarray]:
     return out
 
 
+def first_failure(result: Result) -> str | None:
+    """One line on the first sample that was not a plain success: when, what the solver said,
+    the rows its plan relaxed and the constraints nearest their bounds then (from the
+    result's ``diagnosis``), e.g. ``first fallback at t = 1.3 s: Infeasible_Problem_Detected;
+    nearest: agent1 det(J J^T) (-2.1 %)``."""
+    diagnosis = result.meta.get("diagnosis") or []
+    if not diagnosis:
+        return None
+    d = diagnosis[0]
+    status = str(d.get("status", "")).split("; softened")[0]
+    line = f"first {d['kind']} at t = {d['t']:.1f} s: {status}"
+    if d.get("relaxed"):
+        line += "; relaxed: " + ", ".join(f"{n} ({100 * v:.2g} %)" for n, v in d["relaxed"][:2])
+    if d.get("nearest"):
+        line += "; nearest: " + ", ".join(f"{n} ({100 * v:.2g} %)" for n, v in d["nearest"][:2])
+    if d.get("brake"):
+        line += f"; braked at {d['brake']['rate']:g}/s"
+    return line
+
+
 def compute_metrics(result: Result) -> Metrics:
     """Audit a result: errors, convergence, clearances, singularity margins, bounds, solver."""
     meta = result.meta
@@ -156,6 +179,9 @@ def compute_metrics(result: Result) -> Metrics:
         violation_points=violation_points,
         max_grasp_residual=float(np.abs(result.grasp_residual).max()) if K else 0.0,
         fallbacks=int(np.sum(result.fallback)),
+        softened=int(np.sum(result.softened)),
+        max_slack=float(np.max(result.slack, initial=0.0)),
+        first_failure=first_failure(result),
         solve_time_median=float(np.median(st)) if len(st) else float("nan"),
         solve_time_p95=float(np.percentile(st, 95)) if len(st) else float("nan"),
         solve_time_max=float(np.max(st)) if len(st) else float("nan"),
@@ -188,7 +214,8 @@ def format_metrics(m: Metrics) -> str:
             + (": " + ", ".join(f"{k} x{v}" for k, v in m.violations.items()) if m.violations else ""),
         ),
         ("max grasp residual", f"{m.max_grasp_residual:.3g}"),
-        ("fallbacks", str(m.fallbacks)),
+        ("fallbacks (braked)", str(m.fallbacks)),
+        ("softened samples", f"{m.softened} (max slack {100 * m.max_slack:.3g} % of a bound)"),
         (
             "solve time median / p95 / max",
             f"{1e3 * m.solve_time_median:.1f} / {1e3 * m.solve_time_p95:.1f} / "
@@ -197,5 +224,7 @@ def format_metrics(m: Metrics) -> str:
         ("samples, wall time", f"{m.samples}, {m.wall_time:.1f} s"),
         ("verdict", "OK" if m.ok else "NOT OK"),
     ]
+    if m.first_failure:
+        rows.insert(-1, ("first failure", m.first_failure))
     width = max(len(r[0]) for r in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

@@ -58,11 +58,11 @@ class Solution:
 def judged(
     ocp: OptimalControlProblem, solved: bool, slack: np.ndarray | None, tol: float
 ) -> tuple[bool, bool, np.ndarray]:
-    """(success, softened, relative slack) of a solve that ``solved`` the (softened) problem
-    with slacks ``slack`` (per slack of ``ocp.soft``, in its rows' units; None: all zero)."""
+    """(success, softened, slack) of a solve that ``solved`` the (softened) problem with
+    slacks ``slack`` (per slack of ``ocp.soft``, relative to its row's bound; None: all zero)."""
     if ocp.soft is None:
         return solved, False, np.zeros(0)
-    rel = np.zeros(ocp.soft.n) if slack is None else np.ravel(slack) / ocp.soft.scales(ocp.lbg, ocp.ubg)
+    rel = np.zeros(ocp.soft.n) if slack is None else np.ravel(slack)
     soft = bool(np.max(rel, initial=0.0) > tol)
     return solved and not soft, solved and soft, rel
 

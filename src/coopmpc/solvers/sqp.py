@@ -172,6 +172,8 @@ class GaussNewtonQP:
             slacks = soft.slack_index.tolist()
             self.embedding_slacks = ca.DM(ca.Sparsity.triplet(soft.n, nws, list(range(soft.n)), slacks), 1.0)
             self.slack_eye = ca.DM(ca.Sparsity.triplet(nws, nws, slacks, slacks), 1.0)
+            self._version = -1
+            self.refresh()  # E diag(scale) for the current bounds
             A_soft = self.soft_matrix(A)
             H_soft = self.soft_hessian(self.H)
             with _silenced_stdout():
@@ -195,12 +197,15 @@ class GaussNewtonQP:
             self.H = self.hessian(self.regularization)
             self._cost_version = ocp.cost_version
         self.lbg, self.ubg = ocp.lbg, ocp.ubg
+        if ocp.soft is not None and hasattr(self, "embedding_slacks"):
+            self.E_scaled = ocp.soft.E @ ca.diag(ca.DM(ocp.slack_scale)) @ self.embedding_slacks
         self.first_lower, self.first_upper = ocp.interval_bounds(self.margin * ocp.situation.limits.backoff)
         self._version = ocp.version
 
     def soft_matrix(self, A: ca.DM) -> ca.DM:
-        """The constraint Jacobian of the softened QP: A in the soft layout, plus E on the slacks."""
-        return ca.mtimes(A, self.embedding) + self.ocp.soft.E @ self.embedding_slacks
+        """The constraint Jacobian of the softened QP: A in the soft layout, plus E diag(scale)
+        on the slacks."""
+        return ca.mtimes(A, self.embedding) + self.E_scaled
 
     def soft_hessian(self, H: ca.DM) -> ca.DM:
         """The Hessian of the softened QP: H in the soft layout, the regularisation on the slacks."""
@@ -269,8 +274,7 @@ class GaussNewtonQP:
         if soft:
             sc = ocp.soft
             qp, H, A = self.soft_qp, self.soft_hessian(H), self.soft_matrix(A)
-            weights = ocp.p_situation[-sc.n :]
-            grad_qp = sc.embed(np.array(grad).ravel(), weights)
+            grad_qp = sc.embed(np.array(grad).ravel(), np.full(sc.n, ocp.situation.slack_weight))
             lbx, ubx = sc.embed(lbx), sc.embed(ubx, np.full(sc.n, np.inf))
         try:
             sol = qp(h=H, g=grad_qp, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
@@ -328,8 +332,8 @@ class _SqpBase:
         sc = self.ocp.soft
         hard = np.ones(len(g), bool)
         hard[sc.rows] = False
-        weights = self.ocp.p_situation[-sc.n :]
-        return mu * float(np.sum(excess[hard])) + float(np.dot(weights, sc.minimal(g, gn.lbg, gn.ubg)))
+        rho = self.ocp.situation.slack_weight
+        return mu * float(np.sum(excess[hard])) + rho * float(np.sum(sc.minimal(g, gn.lbg, gn.ubg)))
 
     def outcome(
         self,
