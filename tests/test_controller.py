@@ -1,4 +1,4 @@
-"""The NMPC loop: warm start and the fallback to the shifted previous plan."""
+"""The NMPC loop: warm start, and braking when a solve fails."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from helpers import case
 
+from coopmpc.braking import Brake
 from coopmpc.controller import Controller
 from coopmpc.solvers import Solution, make_backend
 
@@ -38,32 +39,35 @@ class ScriptedBackend:
         return sol
 
 
-def test_failed_solve_applies_the_shifted_previous_plan(ocp):
+def test_failed_solve_brakes_and_the_next_success_takes_over(ocp):
+    """A failed solve is not applied: the controller brakes (inputs in U, no plan of its own),
+    keeps the last plan as the warm start, and applies the next successful solve."""
     backend = ScriptedBackend(ocp, fail_on={2, 3})
     ctrl = Controller(ocp, backend)
     x = X0
     first = ctrl.step(x)
     assert first.success and not first.fallback
-    _, U = ocp.layout.unpack(ctrl.plan)
+    plan = ctrl.plan.copy()
     second, third = ctrl.step(x), ctrl.step(x)
-    assert second.fallback and third.fallback
-    np.testing.assert_allclose(second.u, U[1])
-    np.testing.assert_allclose(third.u, U[2])
+    assert second.fallback and third.fallback and not second.success
+    np.testing.assert_allclose(ctrl.plan, plan)  # the failed solves left the plan alone
+    brake = Brake(ocp).choose(x)
+    np.testing.assert_allclose(second.u, brake.u)
+    assert second.diagnosis["brake"]["rate"] == brake.rate
+    lo, hi = ocp.lbw[ocp.layout.u_index(0)], ocp.ubw[ocp.layout.u_index(0)]
+    assert np.all(second.u >= lo) and np.all(second.u <= hi)
     fourth = ctrl.step(x)
     assert fourth.success and not fourth.fallback
 
 
-def test_fallback_switches_to_the_terminal_controller_once_the_plan_is_exhausted(ocp):
+def test_the_warm_start_after_a_plan_older_than_the_horizon_is_the_cold_start(ocp):
     backend = ScriptedBackend(ocp, fail_on=set(range(2, 10)))
     ctrl = Controller(ocp, backend)
     x = X0
     ctrl.step(x)
-    _, U = ocp.layout.unpack(ctrl.plan)
-    infos = [ctrl.step(x) for _ in range(6)]
-    np.testing.assert_allclose(infos[ocp.N - 2].u, U[-1])
-    np.testing.assert_allclose(infos[-1].u, ocp.terminal_input(x))
-    lo, hi = ocp.lbw[ocp.layout.u_index(0)], ocp.ubw[ocp.layout.u_index(0)]
-    assert np.all(infos[-1].u >= lo) and np.all(infos[-1].u <= hi)
+    for _ in range(ocp.N + 1):
+        ctrl.step(x)
+    np.testing.assert_allclose(backend.guesses[-1], ocp.initial_guess(x))
 
 
 def test_terminal_controller_is_the_holding_wrench_at_the_goal(ocp):

@@ -64,12 +64,13 @@ def test_rti_reports_the_constraint_violation_of_its_iterate(problem):
 
 def test_rti_corrects_or_rejects_an_inadmissible_first_interval(problem):
     """With a margin no input can keep (bounds tightened past each other), rti takes its
-    corrections and then reports the step as failed rather than apply the input."""
+    corrections and then reports the step as failed rather than apply the input (the hard QPs
+    were feasible: the plan is not softened, its first interval is wrong on the model)."""
     sc, ocp, x0, reference = problem
     rti = make_backend("rti", ocp, {"first_interval_margin": 1e4, "max_corrections": 2})
     rti.solve(x0, ocp.initial_guess(x0), None)
     sol = rti.solve(x0, ocp.shifted_guess(reference.w, x0), None)
-    assert not sol.success and "first interval" in sol.status
+    assert not sol.success and not sol.softened and "first interval" in sol.status
     assert sol.iterations == 3
 
 
@@ -117,6 +118,7 @@ def test_qp_errors_are_reported_not_raised(problem, monkeypatch):
         raise RuntimeError("Error in Function::call for 'ocp_qp' [HpipmInterface]")
 
     monkeypatch.setattr(sqp.gn, "qp", broken)
+    monkeypatch.setattr(sqp.gn, "soft_qp", broken)
     sol = sqp.solve(x0, ocp.initial_guess(x0), None)
     assert not sol.success and "QP error" in sol.status
 

@@ -26,6 +26,7 @@ COLUMNS = (
     ("scenario", "{}"),
     ("collision", "{}"),
     ("situation", "{}"),
+    ("plant", "{}"),
     ("solver", "{}"),
     ("median ms", "{:.1f}"),
     ("p95 ms", "{:.1f}"),
@@ -34,11 +35,38 @@ COLUMNS = (
     ("real-time x", "{:.2f}"),
     ("iters", "{:.1f}"),
     ("fallbacks", "{}"),
+    ("softened", "{}"),
+    ("slack max", "{:.1e}"),
+    ("violations", "{}"),
     ("final err m", "{:.2e}"),
+    ("final err rad", "{:.2e}"),
     ("min clear m", "{:.3f}"),
     ("ok", "{}"),
     ("speed-up", "{}"),
 )
+
+
+def perturbation(name: str, scenario: Scenario) -> dict[str, object]:
+    """The plant changes of a named perturbation of a scenario (:data:`PERTURBATIONS`)."""
+    mass = scenario.object.mass
+    presets: dict[str, dict[str, object]] = {
+        "nominal": {},
+        "mass+30": {"plant.object.mass": 1.3 * mass},
+        "mass-30": {"plant.object.mass": 0.7 * mass},
+        "noise": {f"plant.measurement_noise.{k}": 1e-3 for k in ("pose", "velocity", "joints")},
+        # a sideways push of 20 % of the object's weight from t = 10 s
+        "push": {
+            "plant.disturbance.wrench": [0.0, 0.2 * mass * 9.81, 0.0, 0.0, 0.0, 0.0],
+            "plant.disturbance.start": 10.0,
+        },
+    }
+    if name not in presets:
+        raise ValueError(f"unknown perturbation '{name}'; choose from {', '.join(presets)}")
+    return presets[name]
+
+
+#: The named plant perturbations of ``coopmpc bench --plant``.
+PERTURBATIONS = ("nominal", "mass+30", "mass-30", "noise", "push")
 
 
 def run_benchmark(
@@ -48,32 +76,37 @@ def run_benchmark(
     out_dir: Path | None = None,
     collisions: list[str] | None = None,
     parametric: list[bool] | None = None,
+    plants: list[str] | None = None,
 ) -> list[dict]:
-    """Run every (scenario, collision formulation, situation, solver); one row of measurements each.
+    """Run every (scenario, collision formulation, situation, plant, solver); one row each.
 
     ``collisions`` (``exact``, ``conservative``) overrides the scenarios' own
     ``controller.collision``, ``parametric`` (True: the situation as runtime parameters,
     False: compiled in as constants) their ``controller.parametric``; ``None`` keeps them.
+    ``plants``: named perturbations of the plant (:func:`perturbation`; default nominal).
     """
     rows = []
     for name in scenarios:
         loaded = load_scenario(name)
-        for collision, param in itertools.product(collisions or [None], parametric or [None]):
+        for collision, param, plant in itertools.product(
+            collisions or [None], parametric or [None], plants or ["nominal"]
+        ):
             changes = {"controller.collision": collision, "controller.parametric": param}
+            changes.update(perturbation(plant, loaded))
             sc = loaded.with_changes({k: v for k, v in changes.items() if v is not None})
             problem = build(sc)  # once, shared by the back-ends
             situation = "parameters" if sc.controller.parametric else "constants"
             for solver in solvers:
-                label = f"{name}-{sc.controller.collision}-{situation}-{solver}"
+                label = f"{name}-{sc.controller.collision}-{situation}-{plant}-{solver}"
                 out = out_dir / label if out_dir else None
-                rows.append(
-                    _measure(problem, name, sc.controller.collision, situation, solver, duration, out)
-                )
+                row = _measure(problem, name, sc.controller.collision, situation, solver, duration, out)
+                rows.append({**row, "plant": plant})
     for row in rows:
         ref = [
             r
             for r in rows
-            if all(r[k] == row[k] for k in ("scenario", "collision", "situation")) and r["solver"] == "ipopt"
+            if all(r[k] == row[k] for k in ("scenario", "collision", "situation", "plant"))
+            and r["solver"] == "ipopt"
         ]
         row["speed-up"] = f"{ref[0]['median ms'] / row['median ms']:.1f}x" if ref else "-"
     return rows
@@ -105,7 +138,11 @@ def _measure(
         "real-time x": sim_time / loop_wall,
         "iters": float(np.mean(result.iterations)),
         "fallbacks": m.fallbacks,
+        "softened": m.softened,
+        "slack max": m.max_slack,
+        "violations": m.violation_points + m.u_bound_violations,
         "final err m": m.final_position_error,
+        "final err rad": m.final_angle_error,
         "min clear m": min(m.min_clearance.values()) if m.min_clearance else float("nan"),
         "ok": "yes" if m.ok else "NO",
         "build s": result.meta["build_time"],
@@ -139,6 +176,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=["parameters", "constants"],
         help="the situation as runtime parameters or compiled in as constants (default: the scenario's)",
     )
+    parser.add_argument(
+        "--plant",
+        nargs="+",
+        choices=PERTURBATIONS,
+        help="plants that differ from the model: the object 30 %% heavier or lighter, measurement noise "
+        "of 1e-3 on every state, a sideways push of 20 %% of the object's weight from t = 10 s "
+        "(default: nominal)",
+    )
     parser.add_argument("--duration", type=float, help="simulated time [s] (default: each scenario's)")
     parser.add_argument("--out", type=Path, help="keep each run's result in this folder")
     parser.add_argument("--json", type=Path, help="also write the rows as JSON")
@@ -164,7 +209,9 @@ def run_from_args(args: argparse.Namespace) -> int:
             args.json.write_text(json.dumps(rows, indent=2))
         return 0
     parametric = None if args.parametric is None else [v == "parameters" for v in args.parametric]
-    rows = run_benchmark(args.scenarios, args.solvers, args.duration, args.out, args.collision, parametric)
+    rows = run_benchmark(
+        args.scenarios, args.solvers, args.duration, args.out, args.collision, parametric, args.plant
+    )
     print(format_table(rows))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))

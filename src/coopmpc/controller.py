@@ -74,7 +74,7 @@ class PredictionErrorMargin:
     def observe(self, x: np.ndarray) -> np.ndarray | None:
         """The margin for this sample, having measured x (None: no change)."""
         ocp = self.ocp
-        if self.last is None or self.factor == 0 or not ocp.config.parametric:
+        if self.last is None or self.factor == 0:
             return None
         x_prev, u_prev = self.last
         s, cs = ocp.situation, ocp.current_state_set
@@ -145,7 +145,7 @@ class Controller:
             "slack": sol.max_slack,
             "nearest": [[name, margin] for name, margin in cs.nearest(g)],
         }
-        if ocp.soft is not None and sol.slack.size:
+        if sol.softened:
             top = np.argsort(sol.slack)[::-1][:3]
             out["relaxed"] = [[ocp.soft.names[k], float(sol.slack[k])] for k in top if sol.slack[k] > 0]
         return out

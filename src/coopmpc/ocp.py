@@ -213,6 +213,7 @@ class RowBlock:
     j: int
     names: list[str]
     kinds: list[str]
+    state_rows: tuple[int, ...] = ()  # the rows of the state constraint set (plain and barrier rows)
 
 
 #: State-constraint kinds bounded from below only (one slack); the others are two-sided.
@@ -239,12 +240,13 @@ class SoftConstraints:
     """
 
     def __init__(self, ocp: OptimalControlProblem) -> None:
-        rows, signs, names, ns = [], [], [], []
+        rows, signs, names, ns, state_rows = [], [], [], [], []
         row = 0
         for k in range(ocp.N):
             n_k = 0
             for block in ocp._stage_blocks(k):
-                for name, kind in zip(block.names, block.kinds, strict=True):
+                of_state = block.state_rows or (-1,) * len(block.names)  # -1: the terminal set
+                for name, kind, i in zip(block.names, block.kinds, of_state, strict=True):
                     if block.tag in ("node", "barrier", "terminal"):
                         if block.tag == "terminal":
                             sides = [-1]
@@ -254,12 +256,15 @@ class SoftConstraints:
                             sides = [1, -1]
                         for sign in sides:
                             rows.append(row)
+                            state_rows.append(i)
                             signs.append(sign)
                             names.append(f"{name} ({'lower' if sign > 0 else 'upper'} bound)")
                             n_k += 1
                     row += 1
             ns.append(n_k)
         self.rows, self.signs, self.names = np.array(rows, int), np.array(signs, float), names
+        self.state_rows = np.array(state_rows, int)
+        self.terminal_alpha = ocp.config.terminal_alpha
         self.n = len(rows)
         self.E = ca.DM(ca.Sparsity.triplet(row, self.n, rows, list(range(self.n))), signs)
         self.layout = OcpLayout(ocp.system.nx, ocp.system.nu, ocp.N, tuple(ns))
@@ -271,20 +276,24 @@ class SoftConstraints:
         hard += range(self.layout.x_index(ocp.N).start, self.layout.nw)
         self.hard_index, self.slack_index = np.array(hard, int), np.array(slack, int)
 
-    def scales(self, lbg: np.ndarray, ubg: np.ndarray) -> np.ndarray:
-        """Per slack: the largest finite bound of its row in magnitude (1 if none or zero)."""
-        bounds = np.abs(np.stack([lbg[self.rows], ubg[self.rows]]))
+    def scales(self, state_set: ConstraintSet) -> np.ndarray:
+        """Per slack: the largest finite bound of its state-constraint row in magnitude (1 if none
+        or zero; ``terminal_alpha`` for the terminal set), from the bounds in force (untightened:
+        a margin or backoff does not change the weights)."""
+        bounds = np.abs(np.stack([state_set.lower, state_set.upper]))
         bounds[~np.isfinite(bounds)] = 0.0
-        scale = bounds.max(axis=0)
-        return np.where(scale > 0, scale, 1.0)
+        per_row = bounds.max(axis=0)
+        per_row = np.where(per_row > 0, per_row, 1.0)
+        alpha = self.terminal_alpha if self.terminal_alpha else 1.0
+        return np.where(self.state_rows >= 0, per_row[np.maximum(self.state_rows, 0)], alpha)
 
-    def minimal(self, g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray) -> np.ndarray:
+    def minimal(self, g: np.ndarray, lbg: np.ndarray, ubg: np.ndarray, scales: np.ndarray) -> np.ndarray:
         """The smallest (relative) slacks that make hard rows g admissible: the violations per
-        side over the rows' scales."""
+        side over the rows' ``scales``."""
         g = np.ravel(g)[self.rows]
         lower = np.maximum(lbg[self.rows] - g, 0.0)
         upper = np.maximum(g - ubg[self.rows], 0.0)
-        return np.where(self.signs > 0, lower, upper) / self.scales(lbg, ubg)
+        return np.where(self.signs > 0, lower, upper) / scales
 
     def embed(self, w: np.ndarray, s: np.ndarray | None = None) -> np.ndarray:
         """The soft w of a hard w and slacks (default zero)."""
@@ -348,6 +357,28 @@ class Situation:
     P_diag: np.ndarray | None = None
     slack_weight: float = 1e4
     state_margin: np.ndarray | None = None
+
+
+#: The entries of a situation that ``parametric: false`` compiles in (the bounds stay numbers).
+_COMPILED_IN = (
+    "x_des",
+    "Q_diag",
+    "R_diag",
+    "theta",
+    "gamma",
+    "obstacle_center",
+    "obstacle_velocity",
+    "obstacle_shape",
+    "P_diag",
+    "slack_weight",
+)
+
+
+def _same(a: object, b: object) -> bool:
+    """Whether two situation entries are equal (arrays by value, None only with None)."""
+    if a is None or b is None:
+        return a is b
+    return bool(np.array_equal(a, b))
 
 
 class ParameterLayout:
@@ -436,11 +467,18 @@ class OptimalControlProblem:
     # ------------------------------------------------------------------ the situation
     def set_situation(self, situation: Situation) -> None:
         """Take a new situation: goal, weights, load, obstacles and bounds (no rebuild)."""
-        if self.version and not self.config.parametric:
-            raise ValueError(
-                "this OCP has its situation compiled in (parametric: false); build it anew to change it"
-            )
         system, cfg = self.system, self.config
+        previous = getattr(self, "situation", None)
+        changed = [
+            k
+            for k in _COMPILED_IN
+            if previous is not None and not _same(getattr(previous, k), getattr(situation, k))
+        ]
+        if self.version and not cfg.parametric and changed:
+            raise ValueError(
+                f"this OCP has its situation compiled in (parametric: false): {', '.join(changed)} cannot "
+                "change; build it anew (its bounds and state_margin can change)"
+            )
         Z = len(self.obstacle_names)
         for key, shape in (
             ("x_des", (system.nx,)),
@@ -455,9 +493,9 @@ class OptimalControlProblem:
                 raise ValueError(
                     f"situation.{key} has shape {np.shape(getattr(situation, key))}; it needs {shape}"
                 )
-        previous, self.situation = getattr(self, "situation", None), situation
+        self.situation = situation
         if previous is not None and all(
-            np.array_equal(getattr(previous, k), getattr(situation, k))
+            _same(getattr(previous, k), getattr(situation, k))
             for k in ("x_des", "Q_diag", "R_diag", "theta", "P_diag")
         ):  # only obstacles, gamma or bounds changed: the goal's wrench, P and the cost stay
             self.version += 1
@@ -598,7 +636,13 @@ class OptimalControlProblem:
         for j in range(1, substeps + 1):
             at = f"at t+{(k + j / substeps) * self.h:.3g} s"
             blocks.append(
-                RowBlock("node", j, [f"{cs.names[i]} {at}" for i in plain], [cs.kinds[i] for i in plain])
+                RowBlock(
+                    "node",
+                    j,
+                    [f"{cs.names[i]} {at}" for i in plain],
+                    [cs.kinds[i] for i in plain],
+                    tuple(plain),
+                )
             )
             if barrier:
                 blocks.append(
@@ -607,6 +651,7 @@ class OptimalControlProblem:
                         j,
                         [f"{cs.names[i]} (barrier) {at}" for i in barrier],
                         [cs.kinds[i] for i in barrier],
+                        tuple(barrier),
                     )
                 )
         if k == self.N - 1 and cfg.terminal_alpha is not None:
@@ -737,7 +782,7 @@ class OptimalControlProblem:
             self.situation.limits, self.config.input_set
         )
         self.lbg, self.ubg = self._bounds()
-        self.slack_scale = np.zeros(0) if self.soft is None else self.soft.scales(self.lbg, self.ubg)
+        self.slack_scale = np.zeros(0) if self.soft is None else self.soft.scales(self.current_state_set)
         self.p_situation = np.concatenate(
             [self._situation_parameters(), self.slack_scale, [self.situation.slack_weight]]
         )

@@ -13,6 +13,7 @@ result of the steps done, marked incomplete.
 
 from __future__ import annotations
 
+import sys
 import time
 import warnings
 from collections import deque
@@ -128,6 +129,62 @@ class Plant:
         if not sol.success or not np.all(np.isfinite(sol.y)):
             raise RuntimeError(f"plant integration failed at t = {t0:.3f} s: {sol.message}")
         return sol.t, sol.y.T
+
+
+class NanWarnings:
+    """Counts CasADi's "NaN detected" warnings instead of printing each one.
+
+    CasADi writes a warning line to ``sys.stderr`` at every evaluation of a function that
+    returns NaN (a model evaluated at a singular configuration, for instance), which can
+    be thousands of lines in one run. Inside ``with NanWarnings() as nan:`` those lines
+    are counted (``nan.count``, the first kept in ``nan.first``); any other output passes.
+    """
+
+    MARK = "NaN detected"
+
+    def __init__(self) -> None:
+        self.count, self.first, self.t_first = 0, "", None
+        self.t: float | None = None  # the sample time the caller is at
+        self._buffer = ""
+
+    def __enter__(self) -> NanWarnings:
+        self._stream, sys.stderr = sys.stderr, self
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.flush()
+        sys.stderr = self._stream
+
+    def write(self, text: str) -> int:
+        if not self._buffer and "CasADi" not in text:  # not a warning (a progress bar): at once
+            self._stream.write(text)
+            return len(text)
+        self._buffer += text
+        *lines, self._buffer = self._buffer.split("\n")
+        for line in lines:
+            if self.MARK in line:
+                if not self.count:
+                    self.first, self.t_first = line.strip(), self.t
+                self.count += 1
+            else:
+                self._stream.write(line + "\n")
+        return len(text)
+
+    def flush(self) -> None:
+        if self._buffer:
+            text, self._buffer = self._buffer, ""
+            if self.MARK in text:
+                self.count += 1
+            else:
+                self._stream.write(text)
+        self._stream.flush()
+
+    def summary(self) -> str | None:
+        """One line for the run (None if there was no such warning)."""
+        if not self.count:
+            return None
+        when = "" if self.t_first is None else f", first at t = {self.t_first:.1f} s"
+        return f"CasADi reported NaN in a model evaluation {self.count} times{when}: {self.first}"
 
 
 @dataclass
@@ -395,28 +452,30 @@ def _run(
     pushes = np.random.default_rng(truth.disturbance_seed)
     # inputs decided but not yet applied (input delay): the start's holding wrench meanwhile
     pending = deque([system.holding_wrench(x, s.theta)] * truth.input_delay)
+    nan = NanWarnings()
     try:
-        for k in range(steps):
-            t = k * h
-            if world.moving:  # what the robots perceive of the obstacles now
-                controller.set_obstacles(centers=world.centers(t))
-            measured = x if truth.noise_std is None else x + noise.normal(0.0, truth.noise_std)
-            info = controller.step(measured)
-            interrupts.check()  # a solver may have swallowed the signal
-            pending.append(info.u)
-            applied = pending.popleft()
-            plant.theta[10:16] = truth.disturbance(t, pushes)
-            rec.sample(t, x, info, measured, applied, plant.theta[10:16])
-            ts, xs = plant.step(x, applied, t, h)
-            rec.t.extend(ts)
-            rec.x.extend(xs)
-            x = xs[-1]
-            interrupts.check()
-            if progress is not None:
-                err = float(np.linalg.norm(x[: system.m] - ocp.x_des[: system.m]))
-                progress(Progress(k + 1, steps, t + h, info, err, controller))
-            if out_path is not None and checkpoint_every and (k + 1) % checkpoint_every == 0:
-                checkpoint_failed = _checkpoint(rec, out_path, wall0, checkpoint_failed)
+        with nan:
+            for k in range(steps):
+                t = nan.t = k * h
+                if world.moving:  # what the robots perceive of the obstacles now
+                    controller.set_obstacles(centers=world.centers(t))
+                measured = x if truth.noise_std is None else x + noise.normal(0.0, truth.noise_std)
+                info = controller.step(measured)
+                interrupts.check()  # a solver may have swallowed the signal
+                pending.append(info.u)
+                applied = pending.popleft()
+                plant.theta[10:16] = truth.disturbance(t, pushes)
+                rec.sample(t, x, info, measured, applied, plant.theta[10:16])
+                ts, xs = plant.step(x, applied, t, h)
+                rec.t.extend(ts)
+                rec.x.extend(xs)
+                x = xs[-1]
+                interrupts.check()
+                if progress is not None:
+                    err = float(np.linalg.norm(x[: system.m] - ocp.x_des[: system.m]))
+                    progress(Progress(k + 1, steps, t + h, info, err, controller))
+                if out_path is not None and checkpoint_every and (k + 1) % checkpoint_every == 0:
+                    checkpoint_failed = _checkpoint(rec, out_path, wall0, checkpoint_failed)
         status, complete = "complete", True
     except KeyboardInterrupt as e:  # ours, or one CasADi raised anew when it met ours inside a call
         status = "interrupted"
@@ -431,6 +490,9 @@ def _run(
         )
     except Exception as e:  # noqa: BLE001 - any failure must still leave a result
         status = f"failed: {type(e).__name__}: {e}"
+    if nan.count:
+        meta["nan_warnings"] = {"count": nan.count, "first": nan.first, "t_first": nan.t_first}
+        print(nan.summary(), file=sys.stderr)
     with interrupts.deferred():  # written whole, even when a signal arrives now
         result = rec.result(complete, status, time.perf_counter() - wall0)
         if out_path is not None:

@@ -172,7 +172,9 @@ class NlpsolBackend:
             status=str(stats["return_status"]),
             iterations=int(stats.get("iter_count", 0)),
             solve_time=elapsed,
-            objective=float(out["f"]),
+            # the cost J alone (the penalty on the slacks left out)
+            objective=float(out["f"])
+            - (0.0 if slack is None else ocp.situation.slack_weight * float(np.sum(slack))),
             softened=softened,
             slack=rel,
         )

@@ -333,7 +333,9 @@ class _SqpBase:
         hard = np.ones(len(g), bool)
         hard[sc.rows] = False
         rho = self.ocp.situation.slack_weight
-        return mu * float(np.sum(excess[hard])) + rho * float(np.sum(sc.minimal(g, gn.lbg, gn.ubg)))
+        return mu * float(np.sum(excess[hard])) + rho * float(
+            np.sum(sc.minimal(g, gn.lbg, gn.ubg, self.ocp.slack_scale))
+        )
 
     def outcome(
         self,
@@ -370,7 +372,9 @@ class _SqpBase:
         the iteration goes on with the softened QP, and the merit function weights the state
         rows by their slack weights (the softened problem's exact penalty); it converges when
         the step is below ``tol_step`` with the equalities met, and the iterate's remaining
-        violation of the state rows is its slack.
+        violation of the state rows is its slack (or when the merit function no longer
+        decreases: the softened QPs, solved to HPIPM's tolerance against weights of rho, leave
+        steps of 1e-4 that do not vanish).
         """
         gn, ocp, opt = self.gn, self.ocp, self.options
         gn.refresh()
@@ -407,7 +411,11 @@ class _SqpBase:
             d = qp.d
             mu = max(mu, 1.1 * float(np.max(np.abs(qp.lam_g), initial=0.0)))
             phi0 = J + self.merit_violation(g, mu, elastic)
+            # the merit's predicted change along d: the QP removes the linearised violation, but
+            # for the slacks it keeps (elastic mode)
             slope = float(np.dot(np.array(grad).ravel(), d)) - self.merit_violation(g, mu, elastic)
+            if elastic:
+                slope += ocp.situation.slack_weight * float(np.sum(qp.slack))
             alpha = 1.0
             while True:
                 g_new, J_new, _ = gn.res(w + alpha * d, p)
@@ -427,7 +435,11 @@ class _SqpBase:
             if elastic:  # the state rows may keep their slack
                 excess[ocp.soft.rows] = 0.0
             feasible = float(np.max(excess, initial=0.0)) < opt["tol_violation"]
-            if np.max(np.abs(d)) < opt["tol_step"] and feasible:
+            # elastic mode: the softened QP is solved only to HPIPM's tolerance against slack
+            # weights of rho, so its steps do not vanish; a merit function that no longer moves is
+            # the stationary point of the exact penalty
+            stalled = elastic and abs(phi0 - phi) <= 1e-8 * max(1.0, abs(phi0))
+            if (np.max(np.abs(d)) < opt["tol_step"] or stalled) and feasible:
                 status = "converged"
                 break
             if self.time_limit is not None and time.perf_counter() - start > self.time_limit:
@@ -435,7 +447,7 @@ class _SqpBase:
                 break
         slack = None
         if elastic and g_new is not None:
-            slack = ocp.soft.minimal(g_new, gn.lbg, gn.ubg)
+            slack = ocp.soft.minimal(g_new, gn.lbg, gn.ubg, ocp.slack_scale)
         return self.outcome(w, lam_g, status == "converged", status, qps, start, J, slack)
 
 
@@ -506,19 +518,22 @@ class RtiBackend(_SqpBase):
         if not qp.ok:
             elapsed = time.perf_counter() - start
             return Solution(w, qp.lam_g, False, f"QP failed: {qp.status}", steps, elapsed, np.nan)
-        viol = gn.violation(g_new)
-        status = f"rti step (violation {viol:.1e})"
-        if viol > opt["violation_tol"]:
+        excess = _excess(g_new, gn.lbg, gn.ubg)
+        state = np.zeros(len(excess), bool)
+        if ocp.soft is not None:
+            state[ocp.soft.rows] = True
+        viol = float(np.max(excess[~state], initial=0.0))  # the gaps: the plan's own consistency
+        viol_state = float(np.max(excess[state], initial=0.0))
+        status = f"rti step (violation {max(viol, viol_state):.1e})"
+        if viol > opt["violation_tol"] or (viol_first > 0.0 and not soft):
             elapsed = time.perf_counter() - start
             status = f"iterate violates constraints by {viol:.2e} (first interval {viol_first:.2e})"
             return Solution(w, qp.lam_g, False, status, steps, elapsed, float(J))
-        if viol_first > 0.0 and ocp.soft is None:
-            elapsed = time.perf_counter() - start
-            status = f"first interval violates constraints by {viol_first:.2e}"
-            return Solution(w, qp.lam_g, False, status, steps, elapsed, float(J))
         slack = None
-        if soft or viol_first > 0.0:  # the plan holds its state rows only with this slack
-            slack = ocp.soft.minimal(g_new, gn.lbg, gn.ubg)
+        # the plan holds its state rows only with slack: the softened QP's, or beyond the
+        # linearisation's error (any row by violation_tol)
+        if soft or viol_state > opt["violation_tol"]:
+            slack = ocp.soft.minimal(g_new, gn.lbg, gn.ubg, ocp.slack_scale)
             if viol_first > 0.0:
                 status += f"; first interval violates constraints by {viol_first:.2e}"
         return self.outcome(w, qp.lam_g, True, status, steps, start, float(J), slack)

@@ -1,0 +1,212 @@
+"""The softened OCP: exact where the hard one is feasible, solvable where it is not, in every back-end;
+the braking fallback; the diagnosis of a failed sample."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from helpers import case
+
+from coopmpc.braking import Brake
+from coopmpc.controller import Controller
+from coopmpc.ocp import OptimalControlProblem
+from coopmpc.solvers import Solution, make_backend
+
+
+@pytest.fixture(scope="module")
+def paper1():
+    return case("paper-1")
+
+
+def pair(c, **config):
+    """The hard and the softened OCP of a case."""
+    p = c.problem
+    hard = OptimalControlProblem(
+        p.system, dataclasses.replace(p.config, soft=False, **config), p.situation, p.obstacle_names
+    )
+    soft = OptimalControlProblem(
+        p.system, dataclasses.replace(p.config, soft=True, **config), p.situation, p.obstacle_names
+    )
+    return hard, soft
+
+
+def fast_state(c, speed: float) -> np.ndarray:
+    """The start with the object moving at ``speed`` along x: the bases' speed bounds (1 m/s)
+    cannot be met within the first 0.05 s when speed is well above them."""
+    x = c.x0.copy()
+    m = c.system.m
+    x[m] = speed
+    return x
+
+
+@pytest.mark.parametrize("name", ["paper-1", "paper-2"])
+def test_softened_solution_is_the_hard_one_where_that_is_feasible(name):
+    """Exact penalty: from the hard optimum, ipopt on the softened NLP stays there with zero slack,
+    and every multiplier of a state row (relative to its scale) is below the penalty weight."""
+    c = case(name) if name != "paper-1" else case("paper-1")
+    hard, soft = pair(c)
+    h = make_backend("ipopt", hard, {"compile": False}).solve(c.x0, hard.initial_guess(c.x0), None)
+    assert h.success
+    s = make_backend("ipopt", soft, {"compile": False}).solve(c.x0, h.w, h.lam_g)
+    assert s.success and not s.softened and s.max_slack < 1e-6
+    np.testing.assert_allclose(s.w, h.w, atol=1e-5 * max(1.0, np.abs(h.w).max()))
+    assert abs(s.objective - h.objective) <= 1e-6 * abs(h.objective)
+    sc = soft.soft
+    relative = np.abs(h.lam_g[sc.rows]) * soft.slack_scale
+    assert relative.max() < soft.situation.slack_weight
+
+
+@pytest.mark.parametrize("solver", ["sqp", "rti"])
+def test_sqp_back_ends_take_the_hard_qp_where_it_is_feasible(paper1, solver):
+    hard, soft = pair(paper1)
+    a = make_backend(solver, hard, {"compile": False}).solve(paper1.x0, hard.initial_guess(paper1.x0), None)
+    b = make_backend(solver, soft, {"compile": False}).solve(paper1.x0, soft.initial_guess(paper1.x0), None)
+    assert a.success and b.success and not b.softened
+    np.testing.assert_array_equal(a.w, b.w)
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "sqp", "rti"])
+def test_an_infeasible_state_gets_the_least_violating_plan(paper1, solver):
+    """Moving at 2.5 m/s, the speed bounds of 1 m/s cannot hold within the horizon: the hard OCP
+    has no solution, the softened one has, reported as softened (not a success), with its slack
+    and the speed rows it relaxes named; the plan decelerates as hard as U allows."""
+    hard, soft = pair(paper1)
+    x = fast_state(paper1, 2.5)
+    h = make_backend(solver, hard, {"compile": False}).solve(x, hard.initial_guess(x), None)
+    assert not h.success
+    backend = make_backend(solver, soft, {"compile": False})
+    if solver == "rti":  # initialise at a feasible state, as a running loop is
+        backend.solve(paper1.x0, soft.initial_guess(paper1.x0), None)
+    s = backend.solve(x, soft.initial_guess(x), None)
+    assert s.softened and not s.success and s.max_slack > 0.1
+    relaxed = [soft.soft.names[k] for k in np.argsort(s.slack)[::-1][:3]]
+    assert all("speed bound" in n for n in relaxed), relaxed
+    X, U = soft.layout.unpack(s.w)
+    m = paper1.system.m
+    assert X[-1, m] < X[0, m]  # slowing down
+    assert np.all(U >= soft.lbw[soft.layout.u_index(0)] - 1e-9) and np.all(
+        U <= soft.ubw[soft.layout.u_index(0)] + 1e-9
+    )
+
+
+def test_braking_law_decays_the_object_velocity_exponentially(paper1):
+    """On the model, G^T u = g + C v - k M v gives v' = -k v: v(h) = v(0) exp(-k h)."""
+    ocp = paper1.ocp()
+    brake = Brake(ocp)
+    x = fast_state(paper1, 0.05)  # slow enough that the braking input stays inside U
+    m, h = paper1.system.m, 0.01
+    for rate in (1.0, 4.0):
+        u = brake.law(x, rate)
+        assert np.all(u > ocp.u_lower) and np.all(u < ocp.u_upper)
+        x1 = np.array(ocp.F(x, u, ocp.situation.theta)[0]).ravel()
+        # u is held over the step (zero-order hold): v' = -k v at the start only, so to first order
+        np.testing.assert_allclose(x1[m : 2 * m], x[m : 2 * m] * np.exp(-rate * ocp.h), rtol=0.2, atol=1e-3)
+    del h
+
+
+class FailingBackend:
+    """Wraps a back-end; every solve from sample ``first`` on fails, as a solver that gives up."""
+
+    name = "failing"
+    options: dict = {}
+
+    def __init__(self, inner, first: int) -> None:
+        self.inner, self.first, self.calls = inner, first, 0
+
+    def solve(self, x0, w_guess, lam_guess):
+        self.calls += 1
+        if self.calls >= self.first:
+            return Solution(w_guess, np.zeros(1), False, "forced failure", 0, 0.0, np.nan)
+        return self.inner.solve(x0, w_guess, lam_guess)
+
+
+def test_failed_solves_near_the_sphere_brake_without_collision(paper1):
+    """paper-1's team heads for the gap beside the sphere; from t = 3 s on every solve fails. The
+    controller brakes: the team comes to rest holding the object, inputs in U, and no body ever
+    touches the sphere or another (audited at 10 points per sample on the plant)."""
+    from coopmpc.simulation import Plant
+
+    ocp = paper1.ocp()
+    ctrl = Controller(ocp, FailingBackend(make_backend("rti", ocp, {"compile": False}), first=31))
+    plant = Plant(paper1.system)
+    cs, env = ocp.current_state_set, ocp.current_state_set.env0
+    x = paper1.x0.copy()
+    m = paper1.system.m
+    worst = np.inf
+    for k in range(70):
+        info = ctrl.step(x)
+        assert np.all(info.u >= ocp.u_lower - 1e-12) and np.all(info.u <= ocp.u_upper + 1e-12)
+        assert info.fallback == (k >= 30)
+        if info.fallback:
+            assert info.diagnosis["status"] == "forced failure" and "brake" in info.diagnosis
+        _, xs = plant.step(x, info.u, 0.1 * k, 0.1)
+        g = np.array([cs(xi, env) for xi in xs])
+        clearance = g[
+            :, [i for i, kind in enumerate(cs.kinds) if "obstacle" in kind or kind == "agent-agent"]
+        ]
+        worst = min(worst, float(clearance.min()))
+        x = xs[-1]
+    assert worst > 0
+    assert np.linalg.norm(x[m : 2 * m]) < 0.05  # at rest after 4 s of braking
+
+
+def test_a_fallback_is_diagnosed_in_the_result(paper1):
+    """A solver that never finishes in time (a 0.1 ms limit): every sample brakes, the team stays
+    at rest, and the result names the first failure with the solver's status and the nearest
+    constraints; the metrics say so in one line."""
+    import coopmpc
+    from coopmpc.analysis import compute_metrics
+
+    problem = coopmpc.build(paper1.scenario.with_changes({"controller.time_limit": 1e-4}))
+    result = coopmpc.simulate(problem, solver="ipopt", duration=0.3)
+    assert result.fallback.all() and len(result.meta["diagnosis"]) == 3
+    first = result.meta["diagnosis"][0]
+    assert first["kind"] == "fallback" and "WallTime" in first["status"] and first["brake"]["rate"] > 0
+    m = compute_metrics(result)
+    assert m.first_failure.startswith("first fallback at t = 0.0 s: Maximum_WallTime_Exceeded; nearest: ")
+    assert m.violation_points == 0
+    v = result.object_velocity
+    assert np.abs(v).max() < 1e-6  # it started at rest, and braking keeps it there
+
+
+def test_a_stalled_plant_ends_the_run_with_a_reason(paper1, monkeypatch):
+    """The plant's integration stalls (here: allowed 10 evaluations of f for a sample): the run
+    stops at once, keeps the samples done and says where it stalled and what was nearest."""
+    import coopmpc
+    from coopmpc import simulation
+
+    original = simulation.Plant.__init__
+
+    def stingy(self, *args, **kwargs):
+        original(self, *args, **kwargs)
+        self.max_evaluations = 10
+
+    monkeypatch.setattr(simulation.Plant, "__init__", stingy)
+    result = coopmpc.simulate(paper1.problem, solver="rti", duration=0.3)
+    assert not result.complete and result.meta["samples_done"] == 0
+    assert "plant integration stalled at t = 0.0" in result.meta["status"]
+    assert "nearest constraints:" in result.meta["status"]
+
+
+def test_nan_warnings_are_counted_not_printed(capsys):
+    import casadi as ca
+
+    from coopmpc.simulation import NanWarnings
+
+    x = ca.MX.sym("x")
+    solver = ca.nlpsol(
+        "s",
+        "ipopt",
+        {"x": x, "f": ca.log(x) ** 2},
+        {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"},
+    )
+    with NanWarnings() as nan:
+        for _ in range(3):
+            solver(x0=-1.0)
+        print("other output", file=__import__("sys").stderr)
+    err = capsys.readouterr().err
+    assert nan.count >= 3 and "NaN detected" in nan.first
+    assert "NaN detected" not in err and "other output" in err
+    assert nan.summary().startswith(f"CasADi reported NaN in a model evaluation {nan.count} times")
