@@ -104,6 +104,17 @@ class Limits:
         return replace(self, **values)
 
 
+def relative_margins(g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Each row's distance to its nearer bound relative to the bound's size (the largest finite
+    bound of the row, 1 if none or zero): negative where violated."""
+    bounds = np.abs(np.stack([lower, upper]))
+    bounds[~np.isfinite(bounds)] = 0.0
+    scale = bounds.max(axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    with np.errstate(invalid="ignore"):
+        return np.minimum(g - lower, upper - g) / scale
+
+
 @dataclass(frozen=True)
 class ConstraintSet:
     """g(x, env) with lower <= g <= upper; one name and kind per entry."""
@@ -129,20 +140,9 @@ class ConstraintSet:
         hi[fin_hi] -= backoff * np.where(hi[fin_hi] == 0, 1.0, np.abs(hi[fin_hi]))
         return lo, hi
 
-    def margins(
-        self, g: np.ndarray, lower: np.ndarray | None = None, upper: np.ndarray | None = None
-    ) -> np.ndarray:
-        """Each row's distance to its nearer bound relative to the bound's size (the largest
-        finite bound of the row, 1 if none or zero): negative where violated. ``g`` may hold
-        one row of values per state (..., C)."""
-        lo = self.lower if lower is None else lower
-        hi = self.upper if upper is None else upper
-        bounds = np.abs(np.stack([lo, hi]))
-        bounds[~np.isfinite(bounds)] = 0.0
-        scale = bounds.max(axis=0)
-        scale = np.where(scale > 0, scale, 1.0)
-        with np.errstate(invalid="ignore"):
-            return np.minimum(g - lo, hi - g) / scale
+    def margins(self, g: np.ndarray) -> np.ndarray:
+        """Each row's relative distance to its nearer bound (:func:`relative_margins`)."""
+        return relative_margins(g, self.lower, self.upper)
 
     def nearest(self, g: np.ndarray, count: int = 3) -> list[tuple[str, float]]:
         """(name, relative margin) of the ``count`` rows nearest to (or furthest beyond) their bounds."""

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from coopmpc.constraints import COLLISION_KINDS
+from coopmpc.constraints import COLLISION_KINDS, relative_margins
 from coopmpc.geometry import ellipsoid_signed_distance
 from coopmpc.result import Result
 
@@ -163,6 +163,17 @@ def compute_metrics(result: Result) -> Metrics:
     notes = []
     if not result.complete:
         notes.append(f"run incomplete: {meta.get('status')}")
+    elif K and not converged:  # why not: where it ended, how fast, what held it
+        m_task = len(meta["task"])
+        speed = float(np.linalg.norm(result.x[-1, m_task : 2 * m_task]))
+        margins = relative_margins(G[-1], lower[-1], upper[-1])
+        near = np.argsort(margins)[:2]
+        notes.append(
+            f"did not reach the goal: {p_err[-1]:.2f} m and {a_err[-1]:.2g} rad short at the end, "
+            + ("at rest" if speed < 1e-3 else f"moving at {speed:.2g}")
+            + "; nearest constraints then: "
+            + ", ".join(f"{names[k]} ({100 * margins[k]:.2g} % of its bound)" for k in near)
+        )
     return Metrics(
         complete=result.complete,
         status=str(meta.get("status")),
@@ -226,5 +237,6 @@ def format_metrics(m: Metrics) -> str:
     ]
     if m.first_failure:
         rows.insert(-1, ("first failure", m.first_failure))
+    rows[-1:-1] = [("note", note) for note in m.notes if not note.startswith("run incomplete")]
     width = max(len(r[0]) for r in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

@@ -1,0 +1,162 @@
+"""Random scenes nobody tuned: how often a team reaches its goal past spheres beside its path, and
+whether every run, arriving or not, stays inside every constraint.
+
+Run with ``python benchmarks/random_scenes.py [--team paper-1 paper-2] [--scenes 100]
+[--solver rti] [--seed 0] [--out DIR]``. Per team, ``--scenes`` scenes are drawn from
+one seeded generator, as a user would set up a study: the goal 6-12 m from the start in
+a random direction of the plane (the object's orientation kept, the joints at the goal
+by inverse kinematics), and spheres whose centres lie within a band around the straight
+path, anywhere along its middle (paper-1's two-agent team: 1-3 spheres of radius
+0.8-2 m within 2.5 m of the path; paper-2's three-agent team: 0-2 spheres of radius
+0.5-1.2 m within 3 m). A draw that puts a sphere on a body at the start or at the goal
+is rejected by the build (the scenario check) and drawn again. Every scene is run
+once, closed loop, on the plant, and audited at every recorded point.
+
+Prints one row per scene and a summary per team: the share that reached the goal (1 cm,
+0.01 rad), the share with no violation and no collision at any recorded point, and the
+failures counted by kind (stopped short without violating anything, fallbacks,
+stalled plant, other), each with the metrics' own reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import coopmpc
+from coopmpc.analysis import compute_metrics
+from coopmpc.scenario import ScenarioError
+
+TEAMS = {
+    # spheres (count range, radius range, band half-width around the path)
+    "paper-1": ((1, 3), (0.8, 2.0), 2.5),
+    "paper-2": ((0, 2), (0.5, 1.2), 3.0),
+}
+
+
+def draw_scene(team: str, rng: np.random.Generator, index: int) -> coopmpc.Scenario:
+    """One random scene of a team (redrawn until the scenario builds: start and goal clear)."""
+    base = coopmpc.load_scenario(team)
+    (n_lo, n_hi), (r_lo, r_hi), band = TEAMS[team]
+    start = np.asarray(base.object_pose0, float)
+    for _ in range(100):
+        distance, heading = rng.uniform(6.0, 12.0), rng.uniform(-np.pi, np.pi)
+        direction = np.array([np.cos(heading), np.sin(heading)])
+        goal = start.copy()
+        goal[:2] += distance * direction
+        normal = np.array([-direction[1], direction[0]])
+        obstacles = []
+        for z in range(rng.integers(n_lo, n_hi + 1)):
+            along, across, radius = rng.uniform(0.2, 0.8), rng.uniform(-band, band), rng.uniform(r_lo, r_hi)
+            c = start[:2] + along * distance * direction + across * normal
+            obstacles.append(
+                {
+                    "name": f"sphere{z + 1}",
+                    "center": [float(c[0]), float(c[1]), 1.0],
+                    "semi_axes": [radius] * 3,
+                }
+            )
+        sc = base.with_changes(
+            {
+                "name": f"{team}-random-{index}",
+                "object_pose_des": goal.tolist(),
+                "obstacles": obstacles,
+                **{f"agents.{i}.q_des": "auto" for i in range(len(base.agents))},
+            }
+        )
+        try:
+            coopmpc.build(sc)
+        except ScenarioError:
+            continue
+        return sc
+    raise RuntimeError(f"no admissible scene of {team} in 100 draws")
+
+
+def classify(m) -> str:
+    """The kind of a run's outcome."""
+    if m.ok:
+        return "reached"
+    if not m.complete:
+        return "stalled plant" if "stalled" in m.status else "incomplete"
+    if m.violation_points or m.u_bound_violations:
+        return "violated"
+    if m.fallbacks:
+        return "fallbacks"
+    if not m.converged:
+        return "stopped short"
+    return "other"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--team", nargs="+", default=list(TEAMS), choices=list(TEAMS))
+    parser.add_argument("--scenes", type=int, default=100)
+    parser.add_argument("--solver", default="rti")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--duration", type=float, help="simulated time per scene (default: the team's)")
+    parser.add_argument("--out", type=Path, help="keep every run's result and the rows (rows.json) here")
+    args = parser.parse_args()
+    rows = []
+    for team in args.team:
+        rng = np.random.default_rng([args.seed, list(TEAMS).index(team)])
+        for k in range(args.scenes):
+            sc = draw_scene(team, rng, k)
+            out = args.out / sc.name if args.out else None
+            wall = time.perf_counter()
+            result = coopmpc.simulate(sc, solver=args.solver, duration=args.duration, out_dir=out)
+            m = compute_metrics(result)
+            goal = np.asarray(sc.object_pose_des[:2]) - np.asarray(sc.object_pose0[:2])
+            row = {
+                "team": team,
+                "scene": k,
+                "spheres": len(sc.obstacles),
+                "distance": float(np.linalg.norm(goal)),
+                "outcome": classify(m),
+                "final err m": m.final_position_error,
+                "min clear m": min(m.min_clearance.values()) if m.min_clearance else float("nan"),
+                "violations": m.violation_points + m.u_bound_violations,
+                "fallbacks": m.fallbacks,
+                "softened": m.softened,
+                "median ms": 1e3 * m.solve_time_median,
+                "wall s": time.perf_counter() - wall,
+                "why": m.first_failure or "; ".join(m.notes),
+            }
+            rows.append(row)
+            counts = (
+                f"viol {row['violations']:3d}  fallbacks {row['fallbacks']:3d}  softened {row['softened']:3d}"
+            )
+            print(
+                f"{team} {k:3d}  spheres {row['spheres']}  {row['distance']:5.1f} m  {row['outcome']:<14} "
+                f"err {row['final err m']:7.3f} m  clear {row['min clear m']:6.3f} m  {counts}  "
+                f"{row['why'][:160]}",
+                flush=True,
+            )
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "rows.json").write_text(json.dumps(rows, indent=1))
+    print()
+    for team in args.team:
+        mine = [r for r in rows if r["team"] == team]
+        n = len(mine)
+        kinds: dict[str, int] = {}
+        for r in mine:
+            kinds[r["outcome"]] = kinds.get(r["outcome"], 0) + 1
+        safe = sum(r["violations"] == 0 and r["min clear m"] >= 0 for r in mine)
+        print(
+            f"{team} ({args.solver}): reached {kinds.get('reached', 0)}/{n}, no violation and no collision "
+            f"{safe}/{n}; " + ", ".join(f"{k} {v}" for k, v in sorted(kinds.items()))
+        )
+        for spheres in sorted({r["spheres"] for r in mine}):
+            sub = [r for r in mine if r["spheres"] == spheres]
+            reached = sum(r["outcome"] == "reached" for r in sub)
+            print(f"  {spheres} spheres: reached {reached}/{len(sub)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
