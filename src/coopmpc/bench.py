@@ -26,6 +26,7 @@ COLUMNS = (
     ("scenario", "{}"),
     ("collision", "{}"),
     ("situation", "{}"),
+    ("constraints", "{}"),
     ("plant", "{}"),
     ("solver", "{}"),
     ("median ms", "{:.1f}"),
@@ -77,6 +78,7 @@ def run_benchmark(
     collisions: list[str] | None = None,
     parametric: list[bool] | None = None,
     plants: list[str] | None = None,
+    softness: list[bool] | None = None,
 ) -> list[dict]:
     """Run every (scenario, collision formulation, situation, plant, solver); one row each.
 
@@ -84,28 +86,35 @@ def run_benchmark(
     ``controller.collision``, ``parametric`` (True: the situation as runtime parameters,
     False: compiled in as constants) their ``controller.parametric``; ``None`` keeps them.
     ``plants``: named perturbations of the plant (:func:`perturbation`; default nominal).
+    ``softness``: True softens the state constraints (``controller.soft_constraints``), False
+    keeps them hard; None keeps the scenario's.
     """
     rows = []
     for name in scenarios:
         loaded = load_scenario(name)
-        for collision, param, plant in itertools.product(
-            collisions or [None], parametric or [None], plants or ["nominal"]
+        for collision, param, soft, plant in itertools.product(
+            collisions or [None], parametric or [None], softness or [None], plants or ["nominal"]
         ):
-            changes = {"controller.collision": collision, "controller.parametric": param}
+            changes = {
+                "controller.collision": collision,
+                "controller.parametric": param,
+                "controller.soft_constraints": soft,
+            }
             changes.update(perturbation(plant, loaded))
             sc = loaded.with_changes({k: v for k, v in changes.items() if v is not None})
             problem = build(sc)  # once, shared by the back-ends
             situation = "parameters" if sc.controller.parametric else "constants"
+            constraints = "soft" if sc.controller.soft_constraints else "hard"
             for solver in solvers:
-                label = f"{name}-{sc.controller.collision}-{situation}-{plant}-{solver}"
+                label = f"{name}-{sc.controller.collision}-{situation}-{constraints}-{plant}-{solver}"
                 out = out_dir / label if out_dir else None
                 row = _measure(problem, name, sc.controller.collision, situation, solver, duration, out)
-                rows.append({**row, "plant": plant})
+                rows.append({**row, "plant": plant, "constraints": constraints})
     for row in rows:
         ref = [
             r
             for r in rows
-            if all(r[k] == row[k] for k in ("scenario", "collision", "situation", "plant"))
+            if all(r[k] == row[k] for k in ("scenario", "collision", "situation", "constraints", "plant"))
             and r["solver"] == "ipopt"
         ]
         row["speed-up"] = f"{ref[0]['median ms'] / row['median ms']:.1f}x" if ref else "-"
@@ -184,6 +193,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "of 1e-3 on every state, a sideways push of 20 %% of the object's weight from t = 10 s "
         "(default: nominal)",
     )
+    parser.add_argument(
+        "--constraints",
+        nargs="+",
+        choices=["soft", "hard"],
+        help="state constraints softened by slacks or hard (default: the scenario's, soft)",
+    )
     parser.add_argument("--duration", type=float, help="simulated time [s] (default: each scenario's)")
     parser.add_argument("--out", type=Path, help="keep each run's result in this folder")
     parser.add_argument("--json", type=Path, help="also write the rows as JSON")
@@ -209,8 +224,16 @@ def run_from_args(args: argparse.Namespace) -> int:
             args.json.write_text(json.dumps(rows, indent=2))
         return 0
     parametric = None if args.parametric is None else [v == "parameters" for v in args.parametric]
+    softness = None if args.constraints is None else [v == "soft" for v in args.constraints]
     rows = run_benchmark(
-        args.scenarios, args.solvers, args.duration, args.out, args.collision, parametric, args.plant
+        args.scenarios,
+        args.solvers,
+        args.duration,
+        args.out,
+        args.collision,
+        parametric,
+        args.plant,
+        softness,
     )
     print(format_table(rows))
     if args.json:

@@ -59,7 +59,7 @@ class Problem:
     time_limit: float | None
     data: dict[str, Any] = field(repr=False)
     plant: PlantModel = field(default_factory=PlantModel)
-    error_margin: tuple[float, int] = (1.5, 50)  # the controller's PredictionErrorMargin
+    error_margin: tuple[float, int] = (2.0, 50)  # the controller's PredictionErrorMargin
 
     def ocp(self) -> OptimalControlProblem:
         """A new optimal control problem of this problem (its own copy of the situation)."""

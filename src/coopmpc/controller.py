@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from coopmpc.braking import Brake
-from coopmpc.constraints import obstacle_env
+from coopmpc.constraints import COLLISION_KINDS, obstacle_env
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.solvers import Backend, Solution
 
@@ -57,19 +57,23 @@ class PredictionErrorMargin:
 
     At every sample the state the model predicted from the last measurement and input,
     ``F(x_{i-1}, u_{i-1})``, is compared with the one measured, row by row of the state
-    constraints: ``e_i = |g(x_i) - g(F(x_{i-1}, u_{i-1}))|``. The OCP's bounds are moved
-    inwards by ``factor * max(e)`` over the last ``window`` samples (the situation's
-    ``state_margin``), so that a plant that keeps leaving the prediction (a heavier object,
-    a push, a delay) is kept inside its bounds by the margin it has shown it needs. With a
-    perfect model e is the integration error alone (1e-9 or less), and nothing changes.
-    An empirical bound from data, not a guarantee: a mismatch that grows faster than the
-    window learns it can still cross a bound (the slacks then keep the OCP solvable).
+    constraints: ``e_i = |g(x_i) - g(F(x_{i-1}, u_{i-1}))|`` (for a clearance row relative
+    to ``1 + h``: the clearance h grows with the distance, its error with it, and what
+    matters is the error near contact). The OCP's bounds are moved inwards by
+    ``factor * (max(e) + max(e_i - e_{i-1}, 0))`` over the last ``window`` samples (the
+    situation's ``state_margin``; the second term anticipates an error still growing, as
+    at the start of a motion), so that a plant that keeps leaving the prediction (a heavier
+    object, a push, a delay) is kept inside its bounds by the margin it has shown it needs.
+    With a perfect model e is the integration error alone (1e-9 or less), and nothing
+    changes. An empirical bound from data, not a guarantee: a mismatch that grows faster
+    than the margin learns can still cross a bound (the slacks then keep the OCP solvable).
     """
 
-    def __init__(self, ocp: OptimalControlProblem, factor: float = 1.5, window: int = 50) -> None:
+    def __init__(self, ocp: OptimalControlProblem, factor: float = 2.0, window: int = 50) -> None:
         self.ocp, self.factor = ocp, factor
         self.errors: deque[np.ndarray] = deque(maxlen=window)
         self.last: tuple[np.ndarray, np.ndarray] | None = None
+        self.clearance = np.array([k in COLLISION_KINDS for k in ocp.state_set.kinds], bool)
 
     def observe(self, x: np.ndarray) -> np.ndarray | None:
         """The margin for this sample, having measured x (None: no change)."""
@@ -80,11 +84,14 @@ class PredictionErrorMargin:
         s, cs = ocp.situation, ocp.current_state_set
         x_pred = np.array(ocp.F(x_prev, u_prev, s.theta)[0]).ravel()
         env = obstacle_env(s.obstacle_center, s.obstacle_shape)
-        e = np.abs(cs(x, env) - cs(x_pred, env))
+        g = cs(x, env)
+        e = np.abs(g - cs(x_pred, env))
+        e[self.clearance] /= 1.0 + np.maximum(g[self.clearance], 0.0)
         if not np.all(np.isfinite(e)):
             return None
+        growth = np.maximum(e - self.errors[-1], 0.0) if self.errors else e
         self.errors.append(e)
-        return self.factor * np.max(self.errors, axis=0)
+        return self.factor * (np.max(self.errors, axis=0) + growth)
 
     def applied(self, x: np.ndarray, u: np.ndarray) -> None:
         """The input decided at the measured state x (what the next prediction starts from)."""
@@ -98,7 +105,7 @@ class Controller:
     """
 
     def __init__(
-        self, ocp: OptimalControlProblem, backend: Backend, error_margin: tuple[float, int] = (1.5, 50)
+        self, ocp: OptimalControlProblem, backend: Backend, error_margin: tuple[float, int] = (2.0, 50)
     ) -> None:
         self.ocp = ocp
         self.backend = backend

@@ -355,7 +355,7 @@ class Situation:
     obstacle_velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     obstacle_shape: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
     P_diag: np.ndarray | None = None
-    slack_weight: float = 1e4
+    slack_weight: float = 1e5
     state_margin: np.ndarray | None = None
 
 

@@ -316,7 +316,7 @@ class ErrorMarginSpec(Strict):
     """Tightening of the state constraints by the model's observed one-step prediction error:
     ``factor`` times its largest value over the last ``window`` samples (factor 0: off)."""
 
-    factor: float = Field(1.5, ge=0, le=100)
+    factor: float = Field(2.0, ge=0, le=100)
     window: int = Field(50, ge=1, le=100_000)
 
 
@@ -357,7 +357,7 @@ class ControllerSpec(Strict):
         "solvable when the plant leaves the prediction); false: hard state constraints only",
     )
     slack_weight: float = Field(
-        1e4, gt=0, le=LARGEST, description="penalty per unit of violation relative to the bound"
+        1e5, gt=0, le=1e8, description="penalty per unit of violation relative to the bound"
     )
     error_margin: ErrorMarginSpec = Field(default_factory=lambda: ErrorMarginSpec())
 
