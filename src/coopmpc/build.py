@@ -59,7 +59,7 @@ class Problem:
     time_limit: float | None
     data: dict[str, Any] = field(repr=False)
     plant: PlantModel = field(default_factory=PlantModel)
-    error_margin: tuple[float, int] = (2.0, 50)  # the controller's PredictionErrorMargin
+    error_margin: tuple[float, int, float] = (2.0, 50, 0.05)  # the controller's PredictionErrorMargin
 
     def ocp(self) -> OptimalControlProblem:
         """A new optimal control problem of this problem (its own copy of the situation)."""
@@ -296,7 +296,7 @@ def build(scenario: Scenario) -> Problem:
         time_limit=ctrl.time_limit,
         data=data,
         plant=plant_model(scenario, system),
-        error_margin=(ctrl.error_margin.factor, ctrl.error_margin.window),
+        error_margin=(ctrl.error_margin.factor, ctrl.error_margin.window, ctrl.error_margin.initial),
     )
     check_physics(problem)
     interrupts.check()  # a signal CasADi swallowed in its symbolic work stops the build here

@@ -104,15 +104,19 @@ class Limits:
         return replace(self, **values)
 
 
-def relative_margins(g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
-    """Each row's distance to its nearer bound relative to the bound's size (the largest finite
-    bound of the row, 1 if none or zero): negative where violated."""
+def bound_scale(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """The size of each row's bounds: its largest finite bound in magnitude, 1 if none or zero
+    (what relative margins, slacks and tightenings are measured in)."""
     bounds = np.abs(np.stack([lower, upper]))
     bounds[~np.isfinite(bounds)] = 0.0
     scale = bounds.max(axis=0)
-    scale = np.where(scale > 0, scale, 1.0)
+    return np.where(scale > 0, scale, 1.0)
+
+
+def relative_margins(g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Each row's distance to its nearer bound over :func:`bound_scale`: negative where violated."""
     with np.errstate(invalid="ignore"):
-        return np.minimum(g - lower, upper - g) / scale
+        return np.minimum(g - lower, upper - g) / bound_scale(lower, upper)
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from coopmpc.braking import Brake
-from coopmpc.constraints import COLLISION_KINDS, obstacle_env
+from coopmpc.constraints import COLLISION_KINDS, bound_scale, obstacle_env
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.solvers import Backend, Solution
 
@@ -64,13 +64,19 @@ class PredictionErrorMargin:
     situation's ``state_margin``; the second term anticipates an error still growing, as
     at the start of a motion), so that a plant that keeps leaving the prediction (a heavier
     object, a push, a delay) is kept inside its bounds by the margin it has shown it needs.
-    With a perfect model e is the integration error alone (1e-9 or less), and nothing
-    changes. An empirical bound from data, not a guarantee: a mismatch that grows faster
-    than the margin learns can still cross a bound (the slacks then keep the OCP solvable).
+    Before the first comparison (the first sample) the margin is ``initial`` of each
+    row's bound size: nothing is known yet of the model's error, and the first input,
+    from rest and at full acceleration, is where a wrong load shows most. With a perfect
+    model e is the prediction's RK4 integration error alone (1e-3 of a speed bound at most
+    on paper-1, accelerating hard), and little changes. An empirical bound from data, not
+    a guarantee: a mismatch that grows faster than the margin learns can still cross a
+    bound (the slacks then keep the OCP solvable).
     """
 
-    def __init__(self, ocp: OptimalControlProblem, factor: float = 2.0, window: int = 50) -> None:
-        self.ocp, self.factor = ocp, factor
+    def __init__(
+        self, ocp: OptimalControlProblem, factor: float = 2.0, window: int = 50, initial: float = 0.05
+    ) -> None:
+        self.ocp, self.factor, self.initial = ocp, factor, initial
         self.errors: deque[np.ndarray] = deque(maxlen=window)
         self.last: tuple[np.ndarray, np.ndarray] | None = None
         self.clearance = np.array([k in COLLISION_KINDS for k in ocp.state_set.kinds], bool)
@@ -78,8 +84,11 @@ class PredictionErrorMargin:
     def observe(self, x: np.ndarray) -> np.ndarray | None:
         """The margin for this sample, having measured x (None: no change)."""
         ocp = self.ocp
-        if self.last is None or self.factor == 0:
+        if self.factor == 0:
             return None
+        if self.last is None:  # the prior: a share of every bound
+            cs = ocp.current_state_set
+            return self.initial * bound_scale(cs.lower, cs.upper)
         x_prev, u_prev = self.last
         s, cs = ocp.situation, ocp.current_state_set
         x_pred = np.array(ocp.F(x_prev, u_prev, s.theta)[0]).ravel()
@@ -101,11 +110,14 @@ class PredictionErrorMargin:
 class Controller:
     """NMPC controller: a plain object with a ``step(x) -> StepInfo``.
 
-    ``error_margin``: (factor, window) of the :class:`PredictionErrorMargin` (factor 0: off).
+    ``error_margin``: (factor, window, initial) of the :class:`PredictionErrorMargin` (factor 0: off).
     """
 
     def __init__(
-        self, ocp: OptimalControlProblem, backend: Backend, error_margin: tuple[float, int] = (2.0, 50)
+        self,
+        ocp: OptimalControlProblem,
+        backend: Backend,
+        error_margin: tuple[float, int, float] = (2.0, 50, 0.05),
     ) -> None:
         self.ocp = ocp
         self.backend = backend

@@ -53,6 +53,7 @@ from coopmpc.constraints import (
     CollisionMethod,
     ConstraintSet,
     Limits,
+    bound_scale,
     input_bounds,
     input_constraints,
     obstacle_env,
@@ -280,10 +281,7 @@ class SoftConstraints:
         """Per slack: the largest finite bound of its state-constraint row in magnitude (1 if none
         or zero; ``terminal_alpha`` for the terminal set), from the bounds in force (untightened:
         a margin or backoff does not change the weights)."""
-        bounds = np.abs(np.stack([state_set.lower, state_set.upper]))
-        bounds[~np.isfinite(bounds)] = 0.0
-        per_row = bounds.max(axis=0)
-        per_row = np.where(per_row > 0, per_row, 1.0)
+        per_row = bound_scale(state_set.lower, state_set.upper)
         alpha = self.terminal_alpha if self.terminal_alpha else 1.0
         return np.where(self.state_rows >= 0, per_row[np.maximum(self.state_rows, 0)], alpha)
 
@@ -742,10 +740,7 @@ class OptimalControlProblem:
         lo, hi = cs.tightened(backoff)
         margin = self.situation.state_margin
         if margin is not None:
-            bounds = np.abs(np.stack([cs.lower, cs.upper]))
-            bounds[~np.isfinite(bounds)] = 0.0
-            scale = bounds.max(axis=0)
-            margin = np.minimum(np.maximum(margin, 0.0), 0.25 * np.where(scale > 0, scale, 1.0))
+            margin = np.minimum(np.maximum(margin, 0.0), 0.25 * bound_scale(cs.lower, cs.upper))
             lo, hi = lo + margin, hi - margin
         return lo, hi
 

@@ -314,10 +314,14 @@ MAX_SAMPLES = 10_000_000  # samples of one closed loop
 
 class ErrorMarginSpec(Strict):
     """Tightening of the state constraints by the model's observed one-step prediction error:
-    ``factor`` times its largest value over the last ``window`` samples (factor 0: off)."""
+    ``factor`` times its largest value over the last ``window`` samples (factor 0: off), and
+    ``initial`` of every bound's size at the first sample, before any error is seen."""
 
     factor: float = Field(2.0, ge=0, le=100)
     window: int = Field(50, ge=1, le=100_000)
+    initial: float = Field(
+        0.05, ge=0, le=0.25, description="before any error is seen: a share of every bound"
+    )
 
 
 class ControllerSpec(Strict):
