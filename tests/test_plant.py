@@ -81,3 +81,24 @@ def test_a_wrench_on_the_object_is_the_inputs_that_exert_it():
     np.testing.assert_allclose(pushed, shifted, atol=1e-12)
     assert np.abs(pushed - np.array(sy.f(x, u)).ravel()).max() > 1e-3
     assert isinstance(sy.f_param(ca.DM(x), ca.DM(u), ca.DM(theta)), ca.DM)
+
+
+def test_heavier_agents_in_the_plant_only():
+    """plant.agents: a base and a link heavier in the plant than in the model. The plant's own
+    holding wrench keeps it at rest; the model's lets it move (the model is not changed)."""
+    from coopmpc.simulation import Plant
+
+    sc = coopmpc.load_scenario("paper-1").with_changes(
+        {"plant.agents": {"agent1": {"base": {"mass": 6.5}, "links": {"a2": {"mass": 0.3}}}}}
+    )
+    problem = coopmpc.build(sc)
+    model, truth = problem.system, problem.plant.system
+    assert truth is not None and truth is not model
+    x, theta = problem.x0, problem.situation.theta
+    m = model.m
+    np.testing.assert_allclose(model.holding_wrench(x), case("paper-1").system.holding_wrench(x), atol=1e-12)
+    u_true = truth.holding_wrench(x, theta)
+    _, xs = Plant(truth).step(x, u_true, 0.0, 0.1)
+    assert np.abs(xs[-1][m : 2 * m]).max() < 1e-9
+    _, xs = Plant(truth).step(x, model.holding_wrench(x, theta), 0.0, 0.1)
+    assert np.abs(xs[-1][m : 2 * m]).max() > 1e-3

@@ -303,6 +303,26 @@ def build(scenario: Scenario) -> Problem:
     return problem
 
 
+def _plant_system(scenario: Scenario) -> System | None:
+    """The coupled system with the plant's own agent masses and inertias (None: the model's)."""
+    overrides: dict[str, object] = {}
+    for i, agent in enumerate(scenario.agents):
+        spec = scenario.plant.agents.get(agent.name)
+        if spec is None:
+            continue
+        for key in ("mass", "inertia"):
+            if getattr(spec.base, key) is not None:
+                overrides[f"agents.{i}.base.{key}"] = getattr(spec.base, key)
+        for j, joint in enumerate(agent.arm.joints or []):
+            link = spec.links.get(joint.name)
+            for key in ("mass", "inertia") if link is not None else ():
+                if getattr(link, key) is not None:
+                    overrides[f"agents.{i}.arm.joints.{j}.link.{key}"] = getattr(link, key)
+    if not overrides:
+        return None
+    return build_system(scenario.with_changes(overrides))[0]
+
+
 def plant_model(scenario: Scenario, system: System) -> PlantModel:
     """How the scenario's plant differs from the model (its ``plant`` section)."""
     spec = scenario.plant
@@ -325,6 +345,7 @@ def plant_model(scenario: Scenario, system: System) -> PlantModel:
         std = np.concatenate([np.full(m, n.pose), np.full(m, n.velocity), np.full(system.nq, n.joints)])
     d = spec.disturbance
     return PlantModel(
+        system=_plant_system(scenario),
         theta=theta,
         noise_std=std,
         noise_seed=n.seed,

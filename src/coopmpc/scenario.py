@@ -411,10 +411,34 @@ class DisturbanceSpec(Strict):
     seed: int = 0
 
 
+class PlantInertialSpec(Strict):
+    """A body's mass and inertia (3x3 or diagonal, about its centre of mass) as they really are
+    (``null``: as modelled)."""
+
+    mass: float | None = Field(None, gt=0, le=LARGEST)
+    inertia: list[list[float]] | Vec3 | None = None
+
+    @field_validator("inertia")
+    @classmethod
+    def _inertia_psd(cls, v: Any) -> Any:
+        if v is not None:
+            spd_matrix(v, "inertia", allow_psd=True)
+        return v
+
+
+class PlantAgentSpec(Strict):
+    """One agent as it really is: its base, and the links of its arm by the name of the joint
+    that moves them (joint-list arms)."""
+
+    base: PlantInertialSpec = PlantInertialSpec()
+    links: dict[str, PlantInertialSpec] = Field({}, max_length=MAX_JOINTS)
+
+
 class PlantSpec(Strict):
     """How the simulated plant differs from the controller's model (default: it does not)."""
 
     object: PlantObjectSpec = PlantObjectSpec()
+    agents: dict[str, PlantAgentSpec] = Field({}, max_length=MAX_AGENTS)
     measurement_noise: NoiseSpec = NoiseSpec()
     input_delay: int = Field(0, ge=0, le=100, description="samples between a decision and its application")
     disturbance: DisturbanceSpec = DisturbanceSpec()
@@ -493,6 +517,22 @@ class Scenario(Strict):
                     raise ValueError(
                         f"{where}.bounds.{key} has {len(getattr(a.bounds, key))}; it needs {size}"
                     )
+        by_name = {a.name: a for a in self.agents}
+        for name, spec in self.plant.agents.items():
+            if name not in by_name:
+                raise ValueError(f"plant.agents.{name}: no such agent; the agents are {names}")
+            joints = by_name[name].arm.joints
+            if spec.links and joints is None:
+                raise ValueError(
+                    f"plant.agents.{name}.links: the agent's arm comes from a URDF; give the plant's links "
+                    "for joint-list arms only (or a URDF of the real robot as the model)"
+                )
+            unknown = [j for j in spec.links if j not in [jt.name for jt in joints or []]]
+            if unknown:
+                raise ValueError(
+                    f"plant.agents.{name}.links: {unknown} are not joints of its arm "
+                    f"({[jt.name for jt in joints or []]})"
+                )
         return self
 
     @property

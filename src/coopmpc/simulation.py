@@ -41,13 +41,15 @@ if TYPE_CHECKING:
 class PlantModel:
     """How the plant differs from the controller's model (the default: it does not).
 
-    ``theta``: the object's true parameters (:data:`coopmpc.object.OBJECT_PARAMETERS`; None:
-    the model's); ``noise_std``: standard deviation of each measured state entry;
+    ``system``: the coupled system with the agents' true masses and inertias (None: the
+    model's); ``theta``: the object's true parameters (:data:`coopmpc.object.OBJECT_PARAMETERS`;
+    None: the model's); ``noise_std``: standard deviation of each measured state entry;
     ``input_delay``: samples between a decision and its application (the holding wrench
     at the start is applied meanwhile); a disturbance ``wrench`` on the object from
     ``disturbance_start`` on, plus a Gaussian one of ``disturbance_sigma`` drawn per sample.
     """
 
+    system: System | None = None
     theta: np.ndarray | None = None
     noise_std: np.ndarray | None = None
     noise_seed: int = 0
@@ -407,7 +409,9 @@ def _run(
     controller = Controller(ocp, backend, problem.error_margin)
     interrupts.check()  # a signal CasADi swallowed while building (an nlpsol's set-up) stops here
     truth = problem.plant
-    plant = Plant(system, theta=problem.situation.theta if truth.theta is None else truth.theta)
+    plant = Plant(
+        truth.system or system, theta=problem.situation.theta if truth.theta is None else truth.theta
+    )
     s = problem.situation
     world = World(s.obstacle_center.copy(), s.obstacle_velocity.copy(), s.obstacle_shape.copy())
     steps = int(round(duration / h))
