@@ -656,9 +656,12 @@ class OptimalControlProblem:
             blocks.append(RowBlock("terminal", 0, ["terminal set"], ["terminal"]))
         return blocks
 
-    def transcribe(self, sym: type = ca.SX) -> tuple[dict, np.ndarray, np.ndarray, list[bool], list[int]]:
+    def transcribe(
+        self, sym: type = ca.SX, layout: OcpLayout | None = None
+    ) -> tuple[dict, np.ndarray, np.ndarray, list[bool], list[int]]:
         """The NLP with hard state constraints, with ``sym`` (SX: every function inlined; MX:
-        calls to F and the constraints).
+        calls to F and the constraints), its decision variables laid out by ``layout`` (default
+        :attr:`layout`; the soft layout leaves room for the slacks).
 
         Constraint order is stage-wise, ``[gap_0, c_0, gap_1, c_1, ..., gap_{N-1}, c_{N-1}]``
         with ``gap_k = x_{k+1} - F(x_k, u_k)`` and ``c_k`` the rows of :meth:`_stage_blocks`,
@@ -670,15 +673,16 @@ class OptimalControlProblem:
         """
         nx, N, cfg = self.system.nx, self.N, self.config
         F = self.F if sym is ca.SX else rk4_step(self.system.f_param, self.h, cfg.rk_substeps, sym)
-        W = sym.sym("w", self.layout.nw)
+        layout = layout or self.layout
+        W = sym.sym("w", layout.nw)
         p_in = sym.sym("p", self.params.size)
         p = p_in if cfg.parametric else ca.vertcat(p_in[:nx], ca.DM(self.parameters(self.x_des)[nx:]))
         P_ = self.params
         x0, xd, ur = p[P_["x0"]], p[P_["x_des"]], p[P_["u_ref"]]
         q_w, r_w, Pm = p[P_["Q"]], p[P_["R"]], ca.reshape(p[P_["P"]], nx, nx)
         theta, gamma = p[P_["theta"]], p[P_["gamma"]]
-        Xs = [W[self.layout.x_index(k)] for k in range(N + 1)]
-        Us = [W[self.layout.u_index(k)] for k in range(N)]
+        Xs = [W[layout.x_index(k)] for k in range(N + 1)]
+        Us = [W[layout.u_index(k)] for k in range(N)]
         plain = np.nonzero(~self._barrier)[0].tolist()
         barrier = np.nonzero(self._barrier)[0].tolist()
         g_fn = self.state_set.function
@@ -717,21 +721,17 @@ class OptimalControlProblem:
         lbg, ubg = self._bounds()
         return {"x": W, "p": p_in, "f": J, "g": g}, lbg, ubg, eq, ng_stage
 
-    def soft_nlp(self, nlp: dict) -> dict:
-        """The softened NLP of a hard transcription (:meth:`transcribe`), stage-wise in
-        ``soft.layout``: ``min J + rho sum_i s_i`` subject to ``g + E diag(scale) s`` within the
-        same bounds,
-        ``s >= 0`` (:class:`SoftConstraints`; the weights ``w`` are the parameter
+    def soft_nlp(self, sym: type = ca.MX) -> dict:
+        """The softened NLP, stage-wise in ``soft.layout``: the transcription of :meth:`transcribe`
+        on that layout, ``min J + rho sum_i s_i`` subject to ``g + E diag(scale) s`` within the
+        same bounds, ``s >= 0`` (:class:`SoftConstraints`; rho is the parameter
         ``slack_weight``, the scales ``slack_scale``)."""
         soft = self.soft
-        sym = type(nlp["x"])
-        W = sym.sym("w", soft.layout.nw)
-        hard = ca.Function("hard", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
-        w_hard, s = W[soft.hard_index.tolist()], W[soft.slack_index.tolist()]
-        f, g = hard(w_hard, nlp["p"])
-        p = nlp["p"]
-        f = f + p[self.params["slack_weight"]] * ca.sum1(s)
-        return {"x": W, "p": p, "f": f, "g": g + ca.mtimes(soft.E, p[self.params["slack_scale"]] * s)}
+        nlp = self.transcribe(sym, soft.layout)[0]
+        W, p = nlp["x"], nlp["p"]
+        s = W[soft.slack_index.tolist()]
+        f = nlp["f"] + p[self.params["slack_weight"]] * ca.sum1(s)
+        return {"x": W, "p": p, "f": f, "g": nlp["g"] + ca.mtimes(soft.E, p[self.params["slack_scale"]] * s)}
 
     def _state_bounds(self, backoff: float) -> tuple[np.ndarray, np.ndarray]:
         """The state constraints' bounds in the current limits, tightened by ``backoff`` (relative)

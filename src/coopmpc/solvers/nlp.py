@@ -114,9 +114,7 @@ class NlpsolBackend:
         self.options = {**self.defaults, **self.plugin_options(ocp), **options}
         if time_limit is not None:
             self.options.update(self.time_limit_option(time_limit))
-        nlp, _, _, _, _ = ocp.transcribe(ca.MX)
-        if ocp.soft is not None:
-            nlp = ocp.soft_nlp(nlp)
+        nlp = ocp.transcribe(ca.MX)[0] if ocp.soft is None else ocp.soft_nlp(ca.MX)
         solver = ca.nlpsol("ocp", self.plugin, nlp, self.options)
         if compile_code:  # nlpsol's function cache, prepopulated with the compiled oracles
             cache = {name: compile_function(solver.get_function(name)) for name in self.oracles}
