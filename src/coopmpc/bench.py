@@ -172,33 +172,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The benchmark's command-line arguments (shared by ``coopmpc bench`` and benchmarks/run.py)."""
     parser.add_argument("scenarios", nargs="*", default=["paper-1", "paper-2"])
     parser.add_argument("--solvers", nargs="+", default=["ipopt"])
-    parser.add_argument(
-        "--collision",
-        nargs="+",
-        choices=["exact", "conservative"],
-        help="collision formulations to compare (default: each scenario's own)",
+    variants = (  # each: the values to compare, one row per value
+        ("--collision", ["exact", "conservative"], "collision formulations (default: each scenario's own)"),
+        (
+            "--situation",
+            ["parameters", "constants"],
+            "the situation as runtime parameters or compiled in as constants (default: the scenario's)",
+        ),
+        (
+            "--plant",
+            list(PERTURBATIONS),
+            "plants that differ from the model: the object 30 %% heavier or lighter, measurement noise "
+            "of 1e-3 on every state, a sideways push of 20 %% of the object's weight from t = 10 s "
+            "(default: nominal)",
+        ),
+        ("--constraints", ["soft", "hard"], "state constraints softened by slacks or hard (default: soft)"),
     )
-    parser.add_argument(
-        "--situation",
-        dest="parametric",
-        nargs="+",
-        choices=["parameters", "constants"],
-        help="the situation as runtime parameters or compiled in as constants (default: the scenario's)",
-    )
-    parser.add_argument(
-        "--plant",
-        nargs="+",
-        choices=PERTURBATIONS,
-        help="plants that differ from the model: the object 30 %% heavier or lighter, measurement noise "
-        "of 1e-3 on every state, a sideways push of 20 %% of the object's weight from t = 10 s "
-        "(default: nominal)",
-    )
-    parser.add_argument(
-        "--constraints",
-        nargs="+",
-        choices=["soft", "hard"],
-        help="state constraints softened by slacks or hard (default: the scenario's, soft)",
-    )
+    for flag, choices, text in variants:
+        dest = "parametric" if flag == "--situation" else flag[2:]
+        parser.add_argument(flag, dest=dest, nargs="+", choices=choices, help=text)
     parser.add_argument("--duration", type=float, help="simulated time [s] (default: each scenario's)")
     parser.add_argument("--out", type=Path, help="keep each run's result in this folder")
     parser.add_argument("--json", type=Path, help="also write the rows as JSON")

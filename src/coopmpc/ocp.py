@@ -452,6 +452,7 @@ class OptimalControlProblem:
         self._barrier = np.array(
             [config.barrier and k in COLLISION_KINDS for k in self.state_set.kinds], bool
         )
+        self._blocks: dict[int, list[RowBlock]] = {}  # _stage_blocks, per stage (the structure)
         self.soft = SoftConstraints(self) if config.soft else None
         self.params = ParameterLayout(nx, nu, len(obstacle_names), self.soft.n if self.soft else 0)
         self.version = 0
@@ -615,6 +616,8 @@ class OptimalControlProblem:
         F(x_k, u_k)) the plain state rows and the barrier rows; the last stage ends with the
         terminal set. Every row depends on (x_k, u_k) only; stage N has none.
         """
+        if k in self._blocks:
+            return self._blocks[k]
         if k == self.N:
             return []
         nx, cs, cfg = self.system.nx, self.state_set, self.config
@@ -633,27 +636,13 @@ class OptimalControlProblem:
             )
         for j in range(1, substeps + 1):
             at = f"at t+{(k + j / substeps) * self.h:.3g} s"
-            blocks.append(
-                RowBlock(
-                    "node",
-                    j,
-                    [f"{cs.names[i]} {at}" for i in plain],
-                    [cs.kinds[i] for i in plain],
-                    tuple(plain),
-                )
-            )
-            if barrier:
-                blocks.append(
-                    RowBlock(
-                        "barrier",
-                        j,
-                        [f"{cs.names[i]} (barrier) {at}" for i in barrier],
-                        [cs.kinds[i] for i in barrier],
-                        tuple(barrier),
-                    )
-                )
+            for tag, rows, label in (("node", plain, ""), ("barrier", barrier, " (barrier)")):
+                if rows:
+                    names = [f"{cs.names[i]}{label} {at}" for i in rows]
+                    blocks.append(RowBlock(tag, j, names, [cs.kinds[i] for i in rows], tuple(rows)))
         if k == self.N - 1 and cfg.terminal_alpha is not None:
             blocks.append(RowBlock("terminal", 0, ["terminal set"], ["terminal"]))
+        self._blocks[k] = blocks
         return blocks
 
     def transcribe(
