@@ -474,8 +474,20 @@ class RtiBackend(_SqpBase):
         self.last_feedback_time = float("nan")
         self.last_preparation_time = float("nan")
 
+    def softened(self, x0: np.ndarray, w_guess: np.ndarray, start: float, prep: float) -> Solution:
+        """The sample's linearised hard problem is infeasible, or its step leaves the model's
+        constraints violated beyond ``violation_tol``: the softened OCP solved to convergence
+        (elastic SQP) from the warm start. One softened QP step from a linearisation
+        that admits no hard step is not a plan to trust (on random paper-1 scenes it asked for
+        speeds 2-3 times their bounds); the converged one violates the bounds least on the model."""
+        sol = self.converge(x0, np.array(w_guess, float), start)
+        self.last_feedback_time = time.perf_counter() - prep
+        sol.status = f"rti step inadmissible, OCP solved: {sol.status}"
+        return sol
+
     def solve(self, x0: np.ndarray, w_guess: np.ndarray, lam_guess: np.ndarray | None) -> Solution:
-        """One SQP step; the very first call is solved to convergence."""
+        """One SQP step; the very first call, and a sample whose hard QP is infeasible, are
+        solved to convergence."""
         start = time.perf_counter()
         if not self.initialised:
             sol = self.converge(x0, np.array(w_guess, float), start)
@@ -492,13 +504,11 @@ class RtiBackend(_SqpBase):
         prep = time.perf_counter()
         # feedback: the QP with the measured state; the softened QP if the hard one fails
         g[gn.x0_rows] = w[ocp.layout.x_index(0)] - x0
-        soft = False
         qp = gn.step(w, g, A, grad)
-        if not qp.ok and ocp.soft is not None:
-            soft = True
-            qp = gn.step(w, g, A, grad, soft=True)
         done = time.perf_counter()
         self.last_preparation_time, self.last_feedback_time = prep - start, done - prep
+        if not qp.ok and ocp.soft is not None:
+            return self.softened(x0, w_guess, start, prep)
         steps = 1
         while qp.ok:
             w = w + qp.d
@@ -510,10 +520,9 @@ class RtiBackend(_SqpBase):
             # the first interval, which the plant runs next, is inadmissible on the model: correct
             g, A, grad = gn.lin(w, p)
             g = np.array(g).ravel()
-            qp = gn.step(w, g, A, grad, soft=soft)
-            if not qp.ok and not soft and ocp.soft is not None:
-                soft = True
-                qp = gn.step(w, g, A, grad, soft=True)
+            qp = gn.step(w, g, A, grad)
+            if not qp.ok and ocp.soft is not None:
+                return self.softened(x0, w_guess, start, prep)
             steps += 1
         if not qp.ok:
             elapsed = time.perf_counter() - start
@@ -525,15 +534,11 @@ class RtiBackend(_SqpBase):
         viol = float(np.max(excess[~state], initial=0.0))  # the gaps: the plan's own consistency
         viol_state = float(np.max(excess[state], initial=0.0))
         status = f"rti step (violation {max(viol, viol_state):.1e})"
-        if viol > opt["violation_tol"] or (viol_first > 0.0 and not soft):
+        if max(viol, viol_state) > opt["violation_tol"] and ocp.soft is not None:
+            # the step left the model's constraints far behind: not a plan, solve the sample fully
+            return self.softened(x0, w_guess, start, prep)
+        if viol > opt["violation_tol"] or viol_first > 0.0:
             elapsed = time.perf_counter() - start
             status = f"iterate violates constraints by {viol:.2e} (first interval {viol_first:.2e})"
             return Solution(w, qp.lam_g, False, status, steps, elapsed, float(J))
-        slack = None
-        # the plan holds its state rows only with slack: the softened QP's, or beyond the
-        # linearisation's error (any row by violation_tol)
-        if soft or viol_state > opt["violation_tol"]:
-            slack = ocp.soft.minimal(g_new, gn.lbg, gn.ubg, ocp.slack_scale)
-            if viol_first > 0.0:
-                status += f"; first interval violates constraints by {viol_first:.2e}"
-        return self.outcome(w, qp.lam_g, True, status, steps, start, float(J), slack)
+        return self.outcome(w, qp.lam_g, True, status, steps, start, float(J), None)
