@@ -27,6 +27,13 @@ the QP with HPIPM's Riccati-based interior-point method through CasADi's ``conic
   taken from the new iterate (at most ``max_corrections``), and if that does not
   suffice the step is reported as failed. The applied input is thus admissible on
   the model, not only on its linearisation.
+
+Softened constraints (the OCP's :class:`~coopmpc.ocp.SoftConstraints`): ``sqp`` solves
+the hard QP at every iteration and, once one is infeasible, goes on with the softened QP
+(elastic mode, :meth:`_SqpBase.converge`). ``rti`` takes its one hard step; when that QP is
+infeasible, or the step leaves the model's constraints violated beyond ``violation_tol``,
+it solves the sample's softened OCP to convergence instead (:meth:`RtiBackend.softened`):
+one softened step from a linearisation that admits no hard step is not a plan to apply.
 """
 
 from __future__ import annotations
