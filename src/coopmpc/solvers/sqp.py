@@ -96,6 +96,9 @@ class SqpOptions(BackendOptions):
         0.5, ge=0, description="rti: share of the backoff the first input keeps"
     )
     max_corrections: int = Field(3, ge=0, description="rti: extra SQP steps per sample to keep it")
+    softened_max_iter: int = Field(
+        30, gt=0, description="rti: SQP iterations for a sample solved on the softened OCP; then it brakes"
+    )
     regularization: float = Field(1e-6, ge=0, description="added to the QP Hessian")
     regularization_max: float = Field(1e4, gt=0, description="sqp: Levenberg-Marquardt bound")
     hpipm: HpipmOptions = HpipmOptions()
@@ -362,7 +365,7 @@ class _SqpBase:
             status = f"{status}; softened: {self.ocp.soft.names[worst]} by {rel[worst]:.2g}"
         return Solution(w, lam, success, status, steps, time.perf_counter() - start, J, softened, rel)
 
-    def converge(self, x0: np.ndarray, w: np.ndarray, start: float) -> Solution:
+    def converge(self, x0: np.ndarray, w: np.ndarray, start: float, max_iter: int | None = None) -> Solution:
         """Full SQP with an l1-merit backtracking line search, to a KKT point.
 
         Converged when the iterate is feasible to ``tol_violation`` and either its KKT
@@ -394,7 +397,7 @@ class _SqpBase:
         elastic = False
         J = float(ocp.objective(w, p))  # the cost at the current iterate, kept from the line search
         g_new = None
-        for _ in range(opt["max_iter"]):
+        for _ in range(max_iter or opt["max_iter"]):
             g, A, grad = gn.lin(w, p)
             g = np.array(g).ravel()
             if (
@@ -484,10 +487,12 @@ class RtiBackend(_SqpBase):
     def softened(self, x0: np.ndarray, w_guess: np.ndarray, start: float, prep: float) -> Solution:
         """The sample's linearised hard problem is infeasible, or its step leaves the model's
         constraints violated beyond ``violation_tol``: the softened OCP solved to convergence
-        (elastic SQP) from the warm start. One softened QP step from a linearisation
-        that admits no hard step is not a plan to trust (on random paper-1 scenes it asked for
-        speeds 2-3 times their bounds); the converged one violates the bounds least on the model."""
-        sol = self.converge(x0, np.array(w_guess, float), start)
+        (elastic SQP) from the warm start, within ``softened_max_iter`` iterations (a sample
+        that needs more brakes: real time matters more than this plan). One softened QP step
+        from a linearisation that admits no hard step is not a plan to trust (on random paper-1
+        scenes it asked for speeds 2-3 times their bounds); the converged one violates the
+        bounds least on the model."""
+        sol = self.converge(x0, np.array(w_guess, float), start, self.options["softened_max_iter"])
         self.last_feedback_time = time.perf_counter() - prep
         sol.status = f"rti step inadmissible, OCP solved: {sol.status}"
         return sol
