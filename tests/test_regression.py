@@ -40,3 +40,17 @@ def test_a_wrong_object_mass_never_leads_to_a_collision_or_a_fallback(factor):
     assert m.fallbacks == 0, m.first_failure
     assert m.u_bound_violations == 0
     assert m.max_grasp_residual < 1e-6
+
+
+def test_the_beam_between_two_spheres_violates_nothing():
+    """examples/beam-between-spheres.yaml, the scene that made the hard-constrained controller
+    collapse (infeasible solves, violated joint and speed bounds, an arm in its singularity, a
+    stalled plant): with rti, nothing is violated at any recorded point and nothing collides."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "examples" / "beam-between-spheres.yaml"
+    m = compute_metrics(coopmpc.simulate(coopmpc.load_scenario(path), solver="rti"))
+    assert m.complete, m.status
+    assert m.violation_points == 0, m.violations
+    assert min(m.min_clearance.values()) > 0
+    assert m.fallbacks == 0, m.first_failure
