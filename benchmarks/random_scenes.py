@@ -98,6 +98,9 @@ def main() -> int:
     parser.add_argument("--scenes", type=int, default=100)
     parser.add_argument("--solver", default="rti")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--first", type=int, default=0, help="start at this scene (the earlier ones drawn, not run)"
+    )
     parser.add_argument("--duration", type=float, help="simulated time per scene (default: the team's)")
     parser.add_argument("--out", type=Path, help="keep every run's result and the rows (rows.json) here")
     args = parser.parse_args()
@@ -106,9 +109,14 @@ def main() -> int:
         rng = np.random.default_rng([args.seed, list(TEAMS).index(team)])
         for k in range(args.scenes):
             sc = draw_scene(team, rng, k)
+            if k < args.first:
+                continue
             out = args.out / sc.name if args.out else None
             wall = time.perf_counter()
             result = coopmpc.simulate(sc, solver=args.solver, duration=args.duration, out_dir=out)
+            if result.meta.get("signal"):  # Ctrl-C or SIGTERM: simulate kept the run; stop the study
+                print(f"stopped by {result.meta['signal']} in scene {k}", file=sys.stderr)
+                break
             m = compute_metrics(result)
             goal = np.asarray(sc.object_pose_des[:2]) - np.asarray(sc.object_pose0[:2])
             row = {
