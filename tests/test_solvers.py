@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from helpers import case
 
 from coopmpc import codegen
+from coopmpc.ocp import OptimalControlProblem
 from coopmpc.simulation import Plant
 from coopmpc.solvers import BACKENDS, make_backend
 
@@ -74,13 +76,23 @@ def test_rti_corrects_or_rejects_an_inadmissible_first_interval(problem):
     assert sol.iterations == 3
 
 
-def test_rti_fails_honestly_when_its_iterate_is_far_from_feasible(problem):
+def test_rti_never_applies_an_iterate_far_from_feasible(problem):
+    """An rti step whose iterate violates the model's constraints beyond violation_tol is not
+    applied: the sample is solved to convergence instead (on the softened OCP, here feasible: a
+    success), or, with hard constraints only, reported as failed."""
     sc, ocp, x0, reference = problem
-    rti = make_backend("rti", ocp, {"violation_tol": 1e-12})
-    rti.solve(x0, ocp.initial_guess(x0), None)
     x1 = x0.copy()
     x1[sc.system.m : 2 * sc.system.m] += 0.05
+    rti = make_backend("rti", ocp, {"violation_tol": 1e-12})
+    rti.solve(x0, ocp.initial_guess(x0), None)
     sol = rti.solve(x1, ocp.shifted_guess(reference.w, x1), None)
+    assert sol.success and sol.status.startswith("rti step inadmissible, OCP solved: converged")
+    assert sol.iterations > 1
+    p = sc.problem
+    hard = OptimalControlProblem(p.system, replace(p.config, soft=False), p.situation, p.obstacle_names)
+    rti = make_backend("rti", hard, {"violation_tol": 1e-12})
+    rti.solve(x0, hard.initial_guess(x0), None)
+    sol = rti.solve(x1, hard.shifted_guess(reference.w, x1), None)
     assert not sol.success and "violates" in sol.status
 
 
