@@ -93,7 +93,10 @@ class Limits:
     backoff: float = 0.0
 
     def changed(self, **values: object) -> Limits:
-        """A copy with some entries replaced (arrays as given, checked for their length)."""
+        """A copy with some entries replaced (arrays as given, checked for their length); itself
+        when nothing is replaced."""
+        if not values:
+            return self
         for key, value in values.items():
             old = getattr(self, key)
             if isinstance(old, np.ndarray):

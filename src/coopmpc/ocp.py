@@ -760,13 +760,16 @@ class OptimalControlProblem:
 
     def _update_bounds(self) -> None:
         """The numbers that follow the situation: every bound, and the parameters but x0."""
-        # the state constraints with the bounds in force (untightened: what a result is audited by)
-        self.current_state_set = self.state_set.with_limits(self.system, self.situation.limits)
-        self.u_lower, self.u_upper, self.torque_lower, self.torque_upper = input_bounds(
-            self.situation.limits, self.config.input_set
-        )
+        limits = self.situation.limits
+        if limits is not getattr(self, "_limits", None):  # a margin or an obstacle leaves them be
+            self._limits = limits
+            # the state constraints with the bounds in force (untightened: what a result is audited by)
+            self.current_state_set = self.state_set.with_limits(self.system, limits)
+            self.u_lower, self.u_upper, self.torque_lower, self.torque_upper = input_bounds(
+                limits, self.config.input_set
+            )
+            self.slack_scale = np.zeros(0) if self.soft is None else self.soft.scales(self.current_state_set)
         self.lbg, self.ubg = self._bounds()
-        self.slack_scale = np.zeros(0) if self.soft is None else self.soft.scales(self.current_state_set)
         self.p_situation = np.concatenate(
             [self._situation_parameters(), self.slack_scale, [self.situation.slack_weight]]
         )

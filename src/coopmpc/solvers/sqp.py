@@ -207,7 +207,9 @@ class GaussNewtonQP:
             self.H = self.hessian(self.regularization)
             self._cost_version = ocp.cost_version
         self.lbg, self.ubg = ocp.lbg, ocp.ubg
-        if ocp.soft is not None and hasattr(self, "embedding_slacks"):
+        if hasattr(self, "embedding_slacks") and ocp.slack_scale is not getattr(self, "_slack_scale", None):
+            # only when the limits change (the OCP keeps its slack_scale array otherwise)
+            self._slack_scale = ocp.slack_scale
             self.E_scaled = ocp.soft.E @ ca.diag(ca.DM(ocp.slack_scale)) @ self.embedding_slacks
         self.first_lower, self.first_upper = ocp.interval_bounds(self.margin * ocp.situation.limits.backoff)
         self._version = ocp.version
