@@ -14,8 +14,8 @@ once, closed loop, on the plant, and audited at every recorded point.
 
 Prints one row per scene and a summary per team: the share that reached the goal (1 cm,
 0.01 rad), the share with no violation and no collision at any recorded point, and the
-failures counted by kind (stopped short without violating anything, fallbacks,
-stalled plant, other), each with the metrics' own reason.
+failures counted by kind (stopped short without violating anything, braked and stopped
+short (fallbacks), violated, stalled plant, other), each with the metrics' own reason.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import numpy as np
 
 import coopmpc
 from coopmpc.analysis import compute_metrics
+from coopmpc.files import write_text_atomic
 from coopmpc.scenario import ScenarioError
 
 TEAMS = {
@@ -78,8 +79,9 @@ def draw_scene(team: str, rng: np.random.Generator, index: int) -> coopmpc.Scena
 
 
 def classify(m) -> str:
-    """The kind of a run's outcome."""
-    if m.ok:
+    """The kind of a run's outcome (a run that braked at some samples and still arrived,
+    with nothing violated, has reached the goal; the summary counts those apart)."""
+    if m.complete and m.converged and not (m.violation_points or m.u_bound_violations):
         return "reached"
     if not m.complete:
         return "stalled plant" if "stalled" in m.status else "incomplete"
@@ -104,6 +106,8 @@ def main() -> int:
     parser.add_argument("--duration", type=float, help="simulated time per scene (default: the team's)")
     parser.add_argument("--out", type=Path, help="keep every run's result and the rows (rows.json) here")
     args = parser.parse_args()
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for team in args.team:
         rng = np.random.default_rng([args.seed, list(TEAMS).index(team)])
@@ -144,9 +148,8 @@ def main() -> int:
                 f"{row['why'][:160]}",
                 flush=True,
             )
-    if args.out:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "rows.json").write_text(json.dumps(rows, indent=1))
+            if args.out:  # after every scene: a study cut short keeps its rows
+                write_text_atomic(args.out / "rows.json", json.dumps(rows, indent=1))
     print()
     for team in args.team:
         mine = [r for r in rows if r["team"] == team]
@@ -159,6 +162,8 @@ def main() -> int:
             f"{team} ({args.solver}): reached {kinds.get('reached', 0)}/{n}, no violation and no collision "
             f"{safe}/{n}; " + ", ".join(f"{k} {v}" for k, v in sorted(kinds.items()))
         )
+        braked = sum(r["outcome"] == "reached" and r["fallbacks"] > 0 for r in mine)
+        print(f"  reached after braking at some samples: {braked}")
         for spheres in sorted({r["spheres"] for r in mine}):
             sub = [r for r in mine if r["spheres"] == spheres]
             reached = sum(r["outcome"] == "reached" for r in sub)

@@ -387,6 +387,14 @@ class _SqpBase:
         violation of the state rows is its slack (or when the merit function no longer
         decreases: the softened QPs, solved to HPIPM's tolerance against weights of rho, leave
         steps of 1e-4 that do not vanish).
+
+        At ``max_iter`` an iterate that meets every constraint (hard mode, feasible to
+        ``tol_violation``) is a success with the status ``max_iter: feasible iterate, not
+        optimal``: the loop applies it and improves it from the warm start (suboptimal MPC).
+        A cold start far from the goal can need more than 200 Gauss-Newton steps whose
+        length shrinks only linearly while every iterate is already feasible (a paper-2
+        random scene: steps of 3e-3 at iteration 200, violation 1e-9); failing there made
+        ``rti`` brake at every sample and never start.
         """
         gn, ocp, opt = self.gn, self.ocp, self.options
         gn.refresh()
@@ -398,7 +406,7 @@ class _SqpBase:
         qps = 0
         elastic = False
         J = float(ocp.objective(w, p))  # the cost at the current iterate, kept from the line search
-        g_new = None
+        g_new, feasible = None, False
         for _ in range(max_iter or opt["max_iter"]):
             g, A, grad = gn.lin(w, p)
             g = np.array(g).ravel()
@@ -460,7 +468,13 @@ class _SqpBase:
         slack = None
         if elastic and g_new is not None:
             slack = ocp.soft.minimal(g_new, gn.lbg, gn.ubg, ocp.slack_scale)
-        return self.outcome(w, lam_g, status == "converged", status, qps, start, J, slack)
+        success = status == "converged"
+        if status == "max_iter" and not elastic and g_new is not None and feasible:
+            # suboptimal MPC: a plan that meets every constraint of the model is what the loop
+            # needs (feasibility, not optimality, carries the guarantees); the next samples go
+            # on improving it from the warm start
+            success, status = True, "max_iter: feasible iterate, not optimal"
+        return self.outcome(w, lam_g, success, status, qps, start, J, slack)
 
 
 @register("sqp")
