@@ -28,6 +28,7 @@ COLUMNS = (
     ("situation", "{}"),
     ("constraints", "{}"),
     ("plant", "{}"),
+    ("estimator", "{}"),
     ("solver", "{}"),
     ("median ms", "{:.1f}"),
     ("p95 ms", "{:.1f}"),
@@ -41,6 +42,7 @@ COLUMNS = (
     ("violations", "{}"),
     ("final err m", "{:.2e}"),
     ("final err rad", "{:.2e}"),
+    ("mass est err %", "{:.2f}"),
     ("min clear m", "{:.3f}"),
     ("ok", "{}"),
     ("speed-up", "{}"),
@@ -48,12 +50,18 @@ COLUMNS = (
 
 
 def perturbation(name: str, scenario: Scenario) -> dict[str, object]:
-    """The plant changes of a named perturbation of a scenario (:data:`PERTURBATIONS`)."""
+    """The plant changes of a named perturbation of a scenario (:data:`PERTURBATIONS`), or of
+    several joined by commas (``mass+30,com``: the object 30 % heavier and its centre of mass
+    moved)."""
+    if "," in name:
+        return {k: v for part in name.split(",") for k, v in perturbation(part, scenario).items()}
     mass = scenario.object.mass
     presets: dict[str, dict[str, object]] = {
         "nominal": {},
         "mass+30": {"plant.object.mass": 1.3 * mass},
         "mass-30": {"plant.object.mass": 0.7 * mass},
+        # the centre of mass 5 cm along the object's x axis from where the model has it
+        "com": {"plant.object.com": [float(scenario.object.com[0]) + 0.05, *scenario.object.com[1:]]},
         "noise": {f"plant.measurement_noise.{k}": 1e-3 for k in ("pose", "velocity", "joints")},
         # a sideways push of 20 % of the object's weight from t = 10 s
         "push": {
@@ -62,12 +70,14 @@ def perturbation(name: str, scenario: Scenario) -> dict[str, object]:
         },
     }
     if name not in presets:
-        raise ValueError(f"unknown perturbation '{name}'; choose from {', '.join(presets)}")
+        raise ValueError(
+            f"unknown perturbation '{name}'; choose from {', '.join(presets)} (or several joined by commas)"
+        )
     return presets[name]
 
 
 #: The named plant perturbations of ``coopmpc bench --plant``.
-PERTURBATIONS = ("nominal", "mass+30", "mass-30", "noise", "push")
+PERTURBATIONS = ("nominal", "mass+30", "mass-30", "com", "noise", "push")
 
 
 def run_benchmark(
@@ -79,6 +89,7 @@ def run_benchmark(
     parametric: list[bool] | None = None,
     plants: list[str] | None = None,
     softness: list[bool] | None = None,
+    estimators: list[bool] | None = None,
 ) -> list[dict]:
     """Run every (scenario, collision formulation, situation, plant, solver); one row each.
 
@@ -87,34 +98,47 @@ def run_benchmark(
     False: compiled in as constants) their ``controller.parametric``; ``None`` keeps them.
     ``plants``: named perturbations of the plant (:func:`perturbation`; default nominal).
     ``softness``: True softens the state constraints (``controller.soft_constraints``), False
-    keeps them hard; None keeps the scenario's.
+    keeps them hard; None keeps the scenario's. ``estimators``: True runs the load estimator
+    (``controller.estimator`` with its defaults unless the scenario sets one), False none.
     """
     rows = []
     for name in scenarios:
         loaded = load_scenario(name)
-        for collision, param, soft, plant in itertools.product(
-            collisions or [None], parametric or [None], softness or [None], plants or ["nominal"]
+        for collision, param, soft, plant, estimate in itertools.product(
+            collisions or [None],
+            parametric or [None],
+            softness or [None],
+            plants or ["nominal"],
+            estimators or [None],
         ):
-            changes = {
+            changes: dict[str, object] = {
                 "controller.collision": collision,
                 "controller.parametric": param,
                 "controller.soft_constraints": soft,
             }
             changes.update(perturbation(plant, loaded))
             sc = loaded.with_changes({k: v for k, v in changes.items() if v is not None})
+            if estimate is not None and estimate != (sc.controller.estimator is not None):
+                sc = sc.with_changes({"controller.estimator": {} if estimate else None})
             problem = build(sc)  # once, shared by the back-ends
             situation = "parameters" if sc.controller.parametric else "constants"
             constraints = "soft" if sc.controller.soft_constraints else "hard"
+            estimator = "on" if sc.controller.estimator is not None else "off"
             for solver in solvers:
-                label = f"{name}-{sc.controller.collision}-{situation}-{constraints}-{plant}-{solver}"
+                label = "-".join(
+                    (name, sc.controller.collision, situation, constraints, plant, f"est{estimator}", solver)
+                )
                 out = out_dir / label if out_dir else None
                 row = _measure(problem, name, sc.controller.collision, situation, solver, duration, out)
-                rows.append({**row, "plant": plant, "constraints": constraints})
+                rows.append({**row, "plant": plant, "constraints": constraints, "estimator": estimator})
     for row in rows:
         ref = [
             r
             for r in rows
-            if all(r[k] == row[k] for k in ("scenario", "collision", "situation", "constraints", "plant"))
+            if all(
+                r[k] == row[k]
+                for k in ("scenario", "collision", "situation", "constraints", "plant", "estimator")
+            )
             and r["solver"] == "ipopt"
         ]
         row["speed-up"] = f"{ref[0]['median ms'] / row['median ms']:.1f}x" if ref else "-"
@@ -152,6 +176,7 @@ def _measure(
         "violations": m.violation_points + m.u_bound_violations,
         "final err m": m.final_position_error,
         "final err rad": m.final_angle_error,
+        "mass est err %": 100 * m.mass_estimate_error_half_way,
         "min clear m": min(m.min_clearance.values()) if m.min_clearance else float("nan"),
         "ok": "yes" if m.ok else "NO",
         "build s": result.meta["build_time"],
@@ -182,15 +207,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         (
             "--plant",
             list(PERTURBATIONS),
-            "plants that differ from the model: the object 30 %% heavier or lighter, measurement noise "
-            "of 1e-3 on every state, a sideways push of 20 %% of the object's weight from t = 10 s "
-            "(default: nominal)",
+            "plants that differ from the model: the object 30 %% heavier or lighter, its centre of mass "
+            "5 cm off (com), measurement noise of 1e-3 on every state, a sideways push of 20 %% of the "
+            "object's weight from t = 10 s; several joined by commas act together, e.g. noise,push "
+            f"(choose from {', '.join(PERTURBATIONS)}; default: nominal)",
         ),
         ("--constraints", ["soft", "hard"], "state constraints softened by slacks or hard (default: soft)"),
+        ("--estimator", ["off", "on"], "the load estimator off or on (default: the scenario's)"),
     )
     for flag, choices, text in variants:
         dest = "parametric" if flag == "--situation" else flag[2:]
-        parser.add_argument(flag, dest=dest, nargs="+", choices=choices, help=text)
+        parser.add_argument(
+            flag, dest=dest, nargs="+", choices=None if flag == "--plant" else choices, help=text
+        )
     parser.add_argument("--duration", type=float, help="simulated time [s] (default: each scenario's)")
     parser.add_argument("--out", type=Path, help="keep each run's result in this folder")
     parser.add_argument("--json", type=Path, help="also write the rows as JSON")
@@ -217,6 +246,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         return 0
     parametric = None if args.parametric is None else [v == "parameters" for v in args.parametric]
     softness = None if args.constraints is None else [v == "soft" for v in args.constraints]
+    estimators = None if args.estimator is None else [v == "on" for v in args.estimator]
     rows = run_benchmark(
         args.scenarios,
         args.solvers,
@@ -226,6 +256,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         parametric,
         args.plant,
         softness,
+        estimators,
     )
     print(format_table(rows))
     if args.json:

@@ -26,6 +26,7 @@ from coopmpc.constraints import (
     state_constraint_report,
     state_constraints,
 )
+from coopmpc.estimation import EstimatorSettings
 from coopmpc.object import Body, RigidObject
 from coopmpc.ocp import OcpConfig, OptimalControlProblem, Situation
 from coopmpc.robots import Chain, Joint, Link, UrdfError, base_joints, resolve_urdf, urdf_joints, urdf_links
@@ -60,6 +61,7 @@ class Problem:
     data: dict[str, Any] = field(repr=False)
     plant: PlantModel = field(default_factory=PlantModel)
     error_margin: tuple[float, int, float] = (2.0, 50, 0.05)  # the controller's PredictionErrorMargin
+    estimator: EstimatorSettings | None = None  # the controller's LoadEstimator (None: none)
 
     def ocp(self) -> OptimalControlProblem:
         """A new optimal control problem of this problem (its own copy of the situation)."""
@@ -297,10 +299,19 @@ def build(scenario: Scenario) -> Problem:
         data=data,
         plant=plant_model(scenario, system),
         error_margin=(ctrl.error_margin.factor, ctrl.error_margin.window, ctrl.error_margin.initial),
+        estimator=_estimator_settings(scenario),
     )
     check_physics(problem)
     interrupts.check()  # a signal CasADi swallowed in its symbolic work stops the build here
     return problem
+
+
+def _estimator_settings(scenario: Scenario) -> EstimatorSettings | None:
+    spec = scenario.controller.estimator
+    if spec is None:
+        return None
+    values = spec.model_dump()
+    return EstimatorSettings(**{**values, "parameters": tuple(values["parameters"])})
 
 
 def _plant_system(scenario: Scenario) -> System | None:

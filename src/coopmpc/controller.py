@@ -29,6 +29,7 @@ import numpy as np
 
 from coopmpc.braking import Brake
 from coopmpc.constraints import COLLISION_KINDS, bound_scale, obstacle_env
+from coopmpc.estimation import LoadEstimator
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.solvers import Backend, Solution
 
@@ -50,6 +51,8 @@ class StepInfo:
     softened: bool = False
     slack: float = 0.0
     diagnosis: dict[str, Any] = field(default_factory=dict)
+    estimate: np.ndarray | None = None  # the load estimator's, when there is one (and its std)
+    estimate_std: np.ndarray | None = None
 
 
 class PredictionErrorMargin:
@@ -111,6 +114,11 @@ class Controller:
     """NMPC controller: a plain object with a ``step(x) -> StepInfo``.
 
     ``error_margin``: (factor, window, initial) of the :class:`PredictionErrorMargin` (factor 0: off).
+    ``estimator``: a :class:`~coopmpc.estimation.LoadEstimator` whose estimate of the object's
+    parameters (mass, wrench, centre of mass) the OCP takes at every sample, after the
+    prediction error of the last sample has been measured with the estimate then in force
+    (so the margin covers the error the estimate left); the goal's holding wrench u_des and
+    the terminal weight follow the estimated load.
     """
 
     def __init__(
@@ -118,11 +126,13 @@ class Controller:
         ocp: OptimalControlProblem,
         backend: Backend,
         error_margin: tuple[float, int, float] = (2.0, 50, 0.05),
+        estimator: LoadEstimator | None = None,
     ) -> None:
         self.ocp = ocp
         self.backend = backend
         self.brake = Brake(ocp)
         self.margin = PredictionErrorMargin(ocp, *error_margin)
+        self.estimator = estimator
         self.plan: np.ndarray | None = None  # last applied plan's w
         self.lam: np.ndarray | None = None
         self.plan_age = 0  # samples since the plan was computed (its input index now)
@@ -175,6 +185,8 @@ class Controller:
         margin = self.margin.observe(x)
         if margin is not None:
             ocp.set_parameters(state_margin=margin)
+        if self.estimator is not None:
+            ocp.set_parameters(theta=self.estimator.observe(x))
         guess, lam = self._guess(x)
         sol = self.backend.solve(x, guess, lam)
         u = ocp.layout.unpack(sol.w)[1][0]
@@ -193,7 +205,7 @@ class Controller:
             slack=sol.max_slack,
         )
         if info.success:
-            self.margin.applied(x, u)
+            self._applied(x, info)
             return info
         info.diagnosis = self.diagnose(x, sol)
         if not solved:
@@ -207,5 +219,12 @@ class Controller:
                 }
             if not np.all(np.isfinite(info.u)):
                 info.u = np.clip(ocp.u_hold, ocp.u_lower, ocp.u_upper)
-        self.margin.applied(x, info.u)
+        self._applied(x, info)
         return info
+
+    def _applied(self, x: np.ndarray, info: StepInfo) -> None:
+        """The input decided at the measured state x: what the next prediction starts from."""
+        self.margin.applied(x, info.u)
+        if self.estimator is not None:
+            self.estimator.applied(x, info.u)
+            info.estimate, info.estimate_std = self.estimator.estimate, self.estimator.std

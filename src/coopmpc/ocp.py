@@ -511,9 +511,11 @@ class OptimalControlProblem:
                     "controller.weights.P: 'riccati' needs input_cost 'offset' (the goal is an equilibrium "
                     "of the cost only then); give P as 'Q', a number or a list instead"
                 )
-            self.P, self.K = riccati_terminal_weight(
-                system, self.x_des, self.u_hold, self.Q, self.R, self.h, situation.theta
-            )
+            if not self._riccati_current(previous, situation):
+                self.P, self.K = riccati_terminal_weight(
+                    system, self.x_des, self.u_hold, self.Q, self.R, self.h, situation.theta
+                )
+                self._riccati_theta = np.array(situation.theta, float)
         elif cfg.terminal_weight == "Q":
             self.P = self.Q.copy()
         else:
@@ -521,6 +523,18 @@ class OptimalControlProblem:
         self.version += 1
         self.cost_version += 1
         self._update_bounds()
+
+    def _riccati_current(self, previous: Situation | None, situation: Situation) -> bool:
+        """Whether the Riccati terminal weight in force still serves: only the load changed, by
+        less than 1 % of its size since P was computed. An estimated load changes at every
+        sample; the goal's holding wrench follows it exactly, while P (its discrete Riccati
+        equation costs 16 ms on paper-1, ten times the rest of a sample) follows it in steps."""
+        same = ("x_des", "Q_diag", "R_diag", "P_diag")
+        if previous is None or not all(_same(getattr(previous, k), getattr(situation, k)) for k in same):
+            return False
+        ref = self._riccati_theta
+        change = np.linalg.norm(np.asarray(situation.theta, float) - ref)
+        return bool(change <= 1e-2 * max(np.linalg.norm(ref), 1e-12))
 
     def set_goal(self, pose: np.ndarray, q_des: np.ndarray | None = None) -> None:
         """A new goal pose of the object; q_des by inverse kinematics from the current one."""

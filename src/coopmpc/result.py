@@ -5,7 +5,10 @@ Z obstacles, C state constraint rows, T torque rows):
 ``t`` (K), ``x`` (K, nx), ``object_pose`` (K, 6), ``object_velocity`` (K, 6), ``q`` (K, n),
 ``ee_pose`` (K, N, 6), ``t_sample`` (S), ``u`` (S, nu), ``solve_time`` (S),
 ``solver_status`` (S), ``fallback`` (S, the controller braked), ``softened`` (S, the plan
-needed slack), ``slack`` (S, its largest slack relative to the bound), ``iterations`` (S),
+needed slack), ``slack`` (S, its largest slack relative to the bound), ``estimate`` and
+``estimate_std`` (S, E: the load estimator's estimates of the parameters named in
+``meta['estimated_parameters']`` after each sample's measurement, and their standard
+deviations; E = 0 without an estimator), ``iterations`` (S),
 ``x_des`` (S, nx, the goal in force), ``u_applied`` (S, nu, the input the plant got: ``u``
 delayed), ``x_measured`` (S, nx, what the controller saw), ``disturbance`` (S, 6, the wrench on the object),
 ``u_lower``/``u_upper`` (S, nu), ``torque``/``torque_lower``/``torque_upper`` (S, T),
@@ -55,6 +58,8 @@ PER_SAMPLE = (
     "fallback",
     "softened",
     "slack",
+    "estimate",
+    "estimate_std",
     "iterations",
     "x_des",
     "u_lower",
@@ -65,7 +70,12 @@ PER_SAMPLE = (
 )
 ARRAYS = ("t", "t_sample", *PER_POINT, *PER_SAMPLE)
 #: Per-sample arrays that results of coopmpc 0.2 lack, with what they mean there.
-ADDED = {"softened": (bool, False), "slack": (float, 0.0)}
+ADDED = {
+    "softened": lambda S: np.zeros(S, bool),
+    "slack": lambda S: np.zeros(S),
+    "estimate": lambda S: np.zeros((S, 0)),
+    "estimate_std": lambda S: np.zeros((S, 0)),
+}
 
 
 @dataclass
@@ -119,7 +129,7 @@ def load_result(path: str | Path) -> Result:
             if missing:
                 raise ResultError(f"{path} is not a coopmpc result: missing {missing}")
             S = len(data["t_sample"])
-            arrays = {k: data[k] if k in data else np.full(S, ADDED[k][1], ADDED[k][0]) for k in ARRAYS}
+            arrays = {k: data[k] if k in data else ADDED[k](S) for k in ARRAYS}
             meta = json.loads(str(data["meta"]))
     except ResultError:
         raise

@@ -324,6 +324,29 @@ class ErrorMarginSpec(Strict):
     )
 
 
+class EstimatorSpec(Strict):
+    """The load estimator (an extended Kalman filter on the object's parameters, see
+    :mod:`coopmpc.estimation`): what it estimates and how uncertain that is a priori."""
+
+    parameters: list[Literal["mass", "com", "wrench"]] = Field(
+        ["mass", "wrench"], min_length=1, description="mass, com (centre of mass), wrench (external)"
+    )
+    mass_std: float = Field(0.5, gt=0, le=10, description="initial std, relative to the nominal mass")
+    com_std: float = Field(0.1, gt=0, le=100, description="initial std of the centre of mass [m]")
+    wrench_std: float = Field(0.3, gt=0, le=100, description="initial std, relative to the weight")
+    mass_walk: float = Field(0.01, ge=0, le=10, description="random walk, relative mass per sqrt(s)")
+    com_walk: float = Field(0.001, ge=0, le=100, description="random walk [m per sqrt(s)]")
+    wrench_walk: float = Field(0.05, ge=0, le=100, description="random walk, weights per sqrt(s)")
+    measurement_noise: float = Field(1e-3, gt=0, le=1e3, description="assumed std of every measured state")
+    model_noise: float = Field(1e-5, ge=0, le=1e3, description="floor for what no parameter explains")
+
+    @model_validator(mode="after")
+    def _unique(self) -> EstimatorSpec:
+        if len(set(self.parameters)) != len(self.parameters):
+            raise ValueError(f"parameters {self.parameters} name one more than once")
+        return self
+
+
 class ControllerSpec(Strict):
     """Sampled-data NMPC settings."""
 
@@ -364,6 +387,19 @@ class ControllerSpec(Strict):
         1e5, gt=0, le=1e8, description="penalty per unit of violation relative to the bound"
     )
     error_margin: ErrorMarginSpec = Field(default_factory=lambda: ErrorMarginSpec())
+    estimator: EstimatorSpec | None = Field(
+        None,
+        description="estimate the object's load online and give it to the OCP at every sample "
+        "(offset-free under a wrong mass or a push); null: the model's nominal load",
+    )
+
+    @model_validator(mode="after")
+    def _estimator_parametric(self) -> ControllerSpec:
+        if self.estimator is not None and not self.parametric:
+            raise ValueError(
+                "estimator: the estimated load changes the OCP at every sample, which needs parametric: true"
+            )
+        return self
 
     @model_validator(mode="after")
     def _horizon_multiple(self) -> ControllerSpec:

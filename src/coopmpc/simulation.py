@@ -28,6 +28,7 @@ from scipy.integrate import solve_ivp
 from coopmpc import __version__, interrupts
 from coopmpc.constraints import collision_pairs, obstacle_env, pair_name
 from coopmpc.controller import Controller, StepInfo
+from coopmpc.estimation import LoadEstimator
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.result import Result
 from coopmpc.solvers import make_backend
@@ -309,6 +310,12 @@ class _Recorder:
             "fallback": np.array([i.fallback for i in infos], bool),
             "softened": np.array([i.softened for i in infos], bool),
             "slack": np.array([i.slack for i in infos], float),
+            **{
+                key: np.array([getattr(i, key) for i in infos], float).reshape(S, -1)
+                if self.meta["estimated_parameters"] and S
+                else np.zeros((S, len(self.meta["estimated_parameters"])))
+                for key in ("estimate", "estimate_std")
+            },
             "iterations": np.array([i.iterations for i in infos], int),
             "x_des": np.array(self.goal[:S], float).reshape(-1, sys_.nx),
             "x_measured": np.array([v[0] for v in self.plant_side[:S]], float).reshape(-1, sys_.nx),
@@ -406,7 +413,8 @@ def _run(
     # the scenario's options are its own solver's; another back-end takes only those given here
     base_options = problem.solver_options if solver == problem.solver else {}
     backend = make_backend(solver, ocp, {**base_options, **(solver_options or {})}, problem.time_limit)
-    controller = Controller(ocp, backend, problem.error_margin)
+    estimator = None if problem.estimator is None else LoadEstimator(ocp, problem.estimator)
+    controller = Controller(ocp, backend, problem.error_margin, estimator)
     interrupts.check()  # a signal CasADi swallowed while building (an nlpsol's set-up) stops here
     truth = problem.plant
     plant = Plant(
@@ -443,6 +451,9 @@ def _run(
         "u_des": ocp.u_hold.tolist(),
         "x_des": ocp.x_des.tolist(),
         "P": ocp.P.tolist(),
+        "estimated_parameters": [] if estimator is None else estimator.names,
+        # the plant's parameters the estimates are to be compared with (its wrench: 'disturbance')
+        "true_parameters": [] if estimator is None else plant.theta[estimator.index].tolist(),
         "build_time": time.perf_counter() - wall0,
     }
     rec = _Recorder(problem, ocp, world, meta)

@@ -50,6 +50,10 @@ class Metrics:
     wall_time: float
     samples: int
     notes: list[str] = field(default_factory=list)
+    #: the load estimator's relative mass error when the object is half way to its goal, and at
+    #: the end (NaN: no estimator, or its mass not estimated)
+    mass_estimate_error_half_way: float = float("nan")
+    mass_estimate_error_final: float = float("nan")
 
     @property
     def ok(self) -> bool:
@@ -199,7 +203,27 @@ def compute_metrics(result: Result) -> Metrics:
         wall_time=float(meta.get("wall_time", float("nan"))),
         samples=len(st),
         notes=notes,
+        **_mass_estimate_errors(result),
     )
+
+
+def _mass_estimate_errors(result: Result) -> dict[str, float]:
+    """The estimated mass's relative error at the first sample where the object has covered half
+    its initial distance to the goal, and at the last sample."""
+    names = result.meta.get("estimated_parameters", [])
+    S = len(result.t_sample)
+    if "mass" not in names or not S:
+        return {}
+    k = names.index("mass")
+    truth = float(result.meta["true_parameters"][k])
+    err = np.abs(result.estimate[:, k] - truth) / truth
+    position = [i for i, c in enumerate(result.meta["task"]) if c in ("x", "y", "z")]
+    distance = np.linalg.norm(result.x_measured[:, position] - result.x_des[:, position], axis=1)
+    half = np.nonzero(distance <= 0.5 * distance[0])[0]
+    return {
+        "mass_estimate_error_half_way": float(err[half[0]]) if len(half) else float("nan"),
+        "mass_estimate_error_final": float(err[-1]),
+    }
 
 
 def format_metrics(m: Metrics) -> str:
@@ -233,6 +257,17 @@ def format_metrics(m: Metrics) -> str:
             f"{1e3 * m.solve_time_max:.1f} ms",
         ),
         ("samples, wall time", f"{m.samples}, {m.wall_time:.1f} s"),
+        *(
+            [
+                (
+                    "mass estimate error",
+                    f"{100 * m.mass_estimate_error_half_way:.3g} % half way, "
+                    f"{100 * m.mass_estimate_error_final:.3g} % at the end",
+                )
+            ]
+            if np.isfinite(m.mass_estimate_error_final)
+            else []
+        ),
         ("verdict", "OK" if m.ok else "NOT OK"),
     ]
     if m.first_failure:
