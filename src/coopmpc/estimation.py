@@ -14,11 +14,12 @@ entries of theta, a random walk, observed through the model's own one-sample pre
 with F the OCP's RK4 step over one sample, y the measured states and u the input the
 controller applied. One update per sample:
 
-    P-  = P + W h
-    e   = y_{k+1} - F(y_k, u_k, theta(pi))       (the innovation: the prediction error)
-    H   = dF/dtheta (y_k, u_k, theta(pi)) T       (T picks the estimated entries)
-    S   = H P- H^T + V,   K = P- H^T S^-1
-    pi <- pi + K e,       P <- (I - K H) P- (I - K H)^T + K V K^T   (Joseph form)
+    P-  = P + W h,   pi_0 = pi-  (the estimate before this sample)
+    for j = 0, 1, 2 (iterated EKF: relinearised at the updated estimate):
+      H   = dF/dtheta (y_k, u_k, theta(pi_j)) T   (T picks the estimated entries)
+      e   = y_{k+1} - F(y_k, u_k, theta(pi_j)) - H (pi- - pi_j)
+      K   = P- H^T (H P- H^T + V)^-1,   pi_{j+1} = pi- + K e
+    P <- (I - K H) P- (I - K H)^T + K V K^T   (Joseph form)
 
 ``V = (2 sigma^2 + sigma_model^2) I``: the noise sigma of y_{k+1} and that of y_k, which
 reaches y_{k+1} through dF/dy (close to the identity over one sample), and a floor for
@@ -76,7 +77,15 @@ class EstimatorSettings:
 
 
 class LoadEstimator:
-    """The extended Kalman filter of the module docstring, for one OCP's model."""
+    """The extended Kalman filter of the module docstring, for one OCP's model.
+
+    The update is iterated (``ITERATIONS`` relinearisations at the updated estimate, a
+    Gauss-Newton step each on the sample's maximum a posteriori problem): the model is
+    nonlinear in the mass (the mass matrix is inverted), and the first samples move the
+    estimate far from where the prior linearised it; one linearisation then left the
+    filter overconfident (errors of six standard deviations on paper-1)."""
+
+    ITERATIONS = 3
 
     def __init__(self, ocp: OptimalControlProblem, settings: EstimatorSettings | None = None) -> None:
         settings = settings or EstimatorSettings()
@@ -123,21 +132,25 @@ class LoadEstimator:
     def observe(self, y: np.ndarray) -> np.ndarray:
         """Take the measured state of this sample (after the input given to :meth:`applied` at
         the last one); return theta with the updated estimates."""
-        if self._last is not None:
-            y_prev, u_prev = self._last
-            pred, H = self._predict(y_prev, u_prev, self.theta)
-            e = np.asarray(y, float) - np.asarray(pred).ravel()
-            H = np.asarray(H)
-            if np.all(np.isfinite(e)) and np.all(np.isfinite(H)):
-                self.innovation = e
-                P = self.P + self.W * self.ocp.h
-                S = H @ P @ H.T + self.V
-                K = np.linalg.solve(S, H @ P).T
-                step = K @ e
-                I_KH = np.eye(len(step)) - K @ H
-                self.P = I_KH @ P @ I_KH.T + K @ self.V @ K.T
-                self.theta[self.index] += step
-                self.theta[0] = max(self.theta[0], 1e-3 * float(self.ocp.system.theta_nominal[0]))
+        if self._last is None:
+            return self.theta.copy()
+        y_prev, u_prev = self._last
+        y = np.asarray(y, float)
+        P = self.P + self.W * self.ocp.h
+        prior = self.theta[self.index].copy()
+        theta = self.theta.copy()
+        for _ in range(self.ITERATIONS):  # iterated EKF: relinearise at the updated estimate
+            pred, H = (np.asarray(a) for a in self._predict(y_prev, u_prev, theta))
+            e = y - pred.ravel() - H @ (prior - theta[self.index])
+            if not (np.all(np.isfinite(e)) and np.all(np.isfinite(H))):
+                return self.theta.copy()  # a model evaluated where it is singular: keep the estimate
+            K = np.linalg.solve(H @ P @ H.T + self.V, H @ P).T
+            theta[self.index] = prior + K @ e
+            theta[0] = max(theta[0], 1e-3 * float(self.ocp.system.theta_nominal[0]))
+        I_KH = np.eye(len(prior)) - K @ H
+        self.P = I_KH @ P @ I_KH.T + K @ self.V @ K.T
+        self.innovation = y - np.asarray(self._predict(y_prev, u_prev, theta)[0]).ravel()
+        self.theta = theta
         return self.theta.copy()
 
     def applied(self, y: np.ndarray, u: np.ndarray) -> None:

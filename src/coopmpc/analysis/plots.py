@@ -7,7 +7,9 @@
 - ``clearance.png``: exact clearance of every constrained pair, with the zero line
   (the six tightest named with their minimum, the others grey);
 - ``paths_top.png``: a top-down view of the paths, obstacles and bodies;
-- ``paths_side.png``: the same seen from the side (x-z), when the task has z.
+- ``paths_side.png``: the same seen from the side (x-z), when the task has z;
+- ``estimates.png``: the load estimator's estimates against the plant's truth, when the
+  controller estimated the load.
 """
 
 from __future__ import annotations
@@ -225,7 +227,44 @@ def plot_result(result: Result, out_dir: str | Path) -> list[Path]:
     paths.append(plot_paths(result, out / "paths_top.png"))
     if "z" in task:
         paths.append(plot_paths(result, out / "paths_side.png", view="side"))
+    if result.meta.get("estimated_parameters"):
+        paths.append(plot_estimates(result, out / "estimates.png", title_run))
     return paths
+
+
+WRENCH_COLUMNS = ("wrench_fx", "wrench_fy", "wrench_fz", "wrench_mx", "wrench_my", "wrench_mz")
+
+
+def plot_estimates(result: Result, path: str | Path, title_run: str = "") -> Path:
+    """The load estimator's estimates with a band of two standard deviations, against the
+    plant's true values (dashed): the mass, the centre of mass, the external wrench (the
+    plant's push over time)."""
+    names = result.meta["estimated_parameters"]
+    truth = np.asarray(result.meta["true_parameters"], float)
+    t, est, std = result.t_sample, result.estimate, result.estimate_std
+    groups = [
+        (g, [k for k, n in enumerate(names) if n.startswith(g)], unit)
+        for g, unit in (("mass", "kg"), ("com", "m"), ("wrench", "N / N m"))
+    ]
+    groups = [g for g in groups if g[1]]
+    fig, axes = plt.subplots(len(groups), 1, figsize=(8, 2.8 * len(groups)), sharex=True, squeeze=False)
+    for ax, (group, columns, unit) in zip(axes[:, 0], groups, strict=True):
+        for k in columns:
+            (line,) = ax.plot(t, est[:, k], label=f"{names[k]} estimate")
+            band = (est[:, k] - 2 * std[:, k], est[:, k] + 2 * std[:, k])
+            ax.fill_between(t, *band, color=line.get_color(), alpha=0.15)
+            true = (
+                result.disturbance[:, WRENCH_COLUMNS.index(names[k])]
+                if group == "wrench"
+                else np.full(len(t), truth[k])
+            )
+            ax.plot(t, true, "--", color=line.get_color(), lw=1.2, label=f"{names[k]} true (plant)")
+        ax.set_ylabel(f"{group} [{unit}]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    axes[0, 0].set_title(f"{title_run}: load estimates (band: 2 standard deviations) against the plant")
+    axes[-1, 0].set_xlabel("time t [s]")
+    return _save(fig, Path(path))
 
 
 def plot_paths(result: Result, path: str | Path, snapshots: int = 7, view: str = "top") -> Path:
