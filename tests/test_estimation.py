@@ -114,7 +114,7 @@ def test_with_the_estimator_a_heavier_object_arrives(tmp_path):
     sc = sc.with_changes(
         {
             "plant.object.mass": 1.3 * sc.object.mass,
-            "plant.object.com": [0.05, 0.0, 0.0],
+            "plant.object.com": [0.0, 0.0, 0.05],  # along the bar
             "controller.estimator": {},
         }
     )

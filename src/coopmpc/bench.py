@@ -60,8 +60,9 @@ def perturbation(name: str, scenario: Scenario) -> dict[str, object]:
         "nominal": {},
         "mass+30": {"plant.object.mass": 1.3 * mass},
         "mass-30": {"plant.object.mass": 0.7 * mass},
-        # the centre of mass 5 cm along the object's x axis from where the model has it
-        "com": {"plant.object.com": [float(scenario.object.com[0]) + 0.05, *scenario.object.com[1:]]},
+        # the centre of mass 5 cm along the object (its bounding ellipsoid's longest axis) from
+        # where the model has it
+        "com": {"plant.object.com": _com_shifted(scenario, 0.05)},
         "noise": {f"plant.measurement_noise.{k}": 1e-3 for k in ("pose", "velocity", "joints")},
         # a sideways push of 20 % of the object's weight from t = 10 s
         "push": {
@@ -74,6 +75,12 @@ def perturbation(name: str, scenario: Scenario) -> dict[str, object]:
             f"unknown perturbation '{name}'; choose from {', '.join(presets)} (or several joined by commas)"
         )
     return presets[name]
+
+
+def _com_shifted(scenario: Scenario, distance: float) -> list[float]:
+    com = np.array(scenario.object.com, float)
+    com[int(np.argmax(scenario.object.body.semi_axes))] += distance
+    return com.tolist()
 
 
 #: The named plant perturbations of ``coopmpc bench --plant``.

@@ -59,6 +59,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     plant = _pairs(args.plant, "--plant", "object.mass=0.52")
     if plant:
         scenario = scenario.with_changes({f"plant.{k}": v for k, v in plant.items()})
+    if args.estimate and scenario.controller.estimator is None:
+        scenario = scenario.with_changes({"controller.estimator": {}})
     solver = args.solver or scenario.controller.solver
     own = scenario.controller.solver_options if solver == scenario.controller.solver else {}
     validate_options(solver, {**own, **options})
@@ -180,6 +182,12 @@ def main(argv: list[str] | None = None) -> int:
         metavar="KEY=VALUE",
         help="how the simulated plant differs from the model (repeatable; values as YAML), e.g. "
         "--plant object.mass=0.52 --plant measurement_noise.pose=1e-3 --plant input_delay=1",
+    )
+    p.add_argument(
+        "--estimate",
+        action="store_true",
+        help="estimate the object's load online (controller.estimator with its defaults, unless the "
+        "scenario sets one): offset-free when the plant's object is not the model's",
     )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -54,6 +54,8 @@ class Metrics:
     #: the end (NaN: no estimator, or its mass not estimated)
     mass_estimate_error_half_way: float = float("nan")
     mass_estimate_error_final: float = float("nan")
+    mass_estimate_final: float = float("nan")  # kg, and the plant's true mass
+    mass_true: float = float("nan")
 
     @property
     def ok(self) -> bool:
@@ -223,6 +225,8 @@ def _mass_estimate_errors(result: Result) -> dict[str, float]:
     return {
         "mass_estimate_error_half_way": float(err[half[0]]) if len(half) else float("nan"),
         "mass_estimate_error_final": float(err[-1]),
+        "mass_estimate_final": float(result.estimate[-1, k]),
+        "mass_true": truth,
     }
 
 
@@ -260,9 +264,10 @@ def format_metrics(m: Metrics) -> str:
         *(
             [
                 (
-                    "mass estimate error",
-                    f"{100 * m.mass_estimate_error_half_way:.3g} % half way, "
-                    f"{100 * m.mass_estimate_error_final:.3g} % at the end",
+                    "mass estimate (plant's)",
+                    f"{m.mass_estimate_final:.4g} kg ({m.mass_true:.4g} kg): "
+                    f"{100 * m.mass_estimate_error_half_way:.2g} % off half way, "
+                    f"{100 * m.mass_estimate_error_final:.2g} % at the end",
                 )
             ]
             if np.isfinite(m.mass_estimate_error_final)
