@@ -334,8 +334,30 @@ def _plant_system(scenario: Scenario) -> System | None:
     return build_system(scenario.with_changes(overrides))[0]
 
 
+def _check_engine(scenario: Scenario, system: System) -> None:
+    """A MuJoCo plant needs MuJoCo, and agents whose joints the task determines."""
+    if scenario.plant.engine != "mujoco":
+        return
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:
+        raise ScenarioError(
+            "plant.engine: mujoco needs MuJoCo, which is not installed: pip install 'coopmpc[mujoco]' "
+            "(or use plant.engine: coopmpc)"
+        ) from None
+    redundant = [a.name for a in system.agents if a.chain.nq > system.m]
+    if redundant:
+        raise ScenarioError(
+            f"plant.engine: mujoco: agents {redundant} have more joints than the task's {system.m} "
+            "coordinates; the model fixes their null-space motion by q_dot = H v_O, which in MuJoCo would "
+            "need a joint-level controller coopmpc does not have (the arms sag): use plant.engine: coopmpc "
+            "for this team"
+        )
+
+
 def plant_model(scenario: Scenario, system: System) -> PlantModel:
     """How the scenario's plant differs from the model (its ``plant`` section)."""
+    _check_engine(scenario, system)
     spec = scenario.plant
     o = spec.object
     theta = None
@@ -358,6 +380,8 @@ def plant_model(scenario: Scenario, system: System) -> PlantModel:
     return PlantModel(
         system=_plant_system(scenario),
         theta=theta,
+        engine=spec.engine,
+        mujoco=spec.mujoco.model_dump(),
         noise_std=std,
         noise_seed=n.seed,
         input_delay=spec.input_delay,

@@ -470,9 +470,26 @@ class PlantAgentSpec(Strict):
     links: dict[str, PlantInertialSpec] = Field({}, max_length=MAX_JOINTS)
 
 
+class MujocoSpec(Strict):
+    """Settings of the MuJoCo plant (``plant.engine: mujoco``)."""
+
+    timestep: float = Field(
+        1e-4, gt=0, le=2.5e-4, description="MuJoCo's step [s] (above 2.5e-4 it softens the welds)"
+    )
+    integrator: Literal["RK4", "Euler"] = "RK4"
+    contacts: bool = Field(False, description="the bodies' ellipsoids collide (with the floor, if any)")
+    floor: bool = Field(False, description="a floor plane at z = 0 (a collider only with contacts)")
+
+
 class PlantSpec(Strict):
     """How the simulated plant differs from the controller's model (default: it does not)."""
 
+    engine: Literal["coopmpc", "mujoco"] = Field(
+        "coopmpc",
+        description="coopmpc: the model's own closed-chain dynamics, integrated by SciPy; mujoco: the "
+        "MuJoCo physics engine on a model generated from the scenario (the mujoco extra)",
+    )
+    mujoco: MujocoSpec = MujocoSpec()
     object: PlantObjectSpec = PlantObjectSpec()
     agents: dict[str, PlantAgentSpec] = Field({}, max_length=MAX_AGENTS)
     measurement_noise: NoiseSpec = NoiseSpec()

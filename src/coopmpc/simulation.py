@@ -44,7 +44,9 @@ class PlantModel:
 
     ``system``: the coupled system with the agents' true masses and inertias (None: the
     model's); ``theta``: the object's true parameters (:data:`coopmpc.object.OBJECT_PARAMETERS`;
-    None: the model's); ``noise_std``: standard deviation of each measured state entry;
+    None: the model's); ``engine``: ``coopmpc`` (:class:`Plant`) or ``mujoco``
+    (:class:`~coopmpc.mujoco_plant.MujocoPlant`, with the keyword arguments ``mujoco``);
+    ``noise_std``: standard deviation of each measured state entry;
     ``input_delay``: samples between a decision and its application (the holding wrench
     at the start is applied meanwhile); a disturbance ``wrench`` on the object from
     ``disturbance_start`` on, plus a Gaussian one of ``disturbance_sigma`` drawn per sample.
@@ -52,6 +54,8 @@ class PlantModel:
 
     system: System | None = None
     theta: np.ndarray | None = None
+    engine: str = "coopmpc"
+    mujoco: dict[str, Any] = field(default_factory=dict)  # MujocoPlant's keyword arguments
     noise_std: np.ndarray | None = None
     noise_seed: int = 0
     input_delay: int = 0
@@ -66,6 +70,18 @@ class PlantModel:
         if self.disturbance_sigma > 0:
             w += rng.normal(0.0, self.disturbance_sigma, 6)
         return w
+
+
+def make_plant(truth: PlantModel, system: System, theta: np.ndarray) -> Plant:
+    """The plant a closed loop runs on: the model's system unless ``truth`` has its own, the
+    object's parameters ``truth.theta`` (or theta), integrated by its engine."""
+    true_system = truth.system or system
+    true_theta = theta if truth.theta is None else truth.theta
+    if truth.engine == "mujoco":
+        from coopmpc.mujoco_plant import MujocoPlant  # the mujoco extra
+
+        return MujocoPlant(true_system, theta=true_theta, **truth.mujoco)  # type: ignore[return-value]
+    return Plant(true_system, theta=true_theta)
 
 
 class PlantStalled(RuntimeError):
@@ -417,9 +433,7 @@ def _run(
     controller = Controller(ocp, backend, problem.error_margin, estimator)
     interrupts.check()  # a signal CasADi swallowed while building (an nlpsol's set-up) stops here
     truth = problem.plant
-    plant = Plant(
-        truth.system or system, theta=problem.situation.theta if truth.theta is None else truth.theta
-    )
+    plant = make_plant(truth, system, problem.situation.theta)
     s = problem.situation
     world = World(s.obstacle_center.copy(), s.obstacle_velocity.copy(), s.obstacle_shape.copy())
     steps = int(round(duration / h))
