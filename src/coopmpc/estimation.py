@@ -68,10 +68,10 @@ class EstimatorSettings:
     parameters: tuple[str, ...] = ("mass", "wrench")
     mass_std: float = 0.5
     com_std: float = 0.1
-    wrench_std: float = 0.3
+    wrench_std: float = 0.1
     mass_walk: float = 0.01
     com_walk: float = 0.001
-    wrench_walk: float = 0.05
+    wrench_walk: float = 0.02
     measurement_noise: float = 1e-3
     model_noise: float = 1e-5
 

@@ -333,10 +333,10 @@ class EstimatorSpec(Strict):
     )
     mass_std: float = Field(0.5, gt=0, le=10, description="initial std, relative to the nominal mass")
     com_std: float = Field(0.1, gt=0, le=100, description="initial std of the centre of mass [m]")
-    wrench_std: float = Field(0.3, gt=0, le=100, description="initial std, relative to the weight")
+    wrench_std: float = Field(0.1, gt=0, le=100, description="initial std, relative to the weight")
     mass_walk: float = Field(0.01, ge=0, le=10, description="random walk, relative mass per sqrt(s)")
     com_walk: float = Field(0.001, ge=0, le=100, description="random walk [m per sqrt(s)]")
-    wrench_walk: float = Field(0.05, ge=0, le=100, description="random walk, weights per sqrt(s)")
+    wrench_walk: float = Field(0.02, ge=0, le=100, description="random walk, weights per sqrt(s)")
     measurement_noise: float = Field(1e-3, gt=0, le=1e3, description="assumed std of every measured state")
     model_noise: float = Field(1e-5, ge=0, le=1e3, description="floor for what no parameter explains")
 
