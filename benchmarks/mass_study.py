@@ -7,7 +7,8 @@ runs twice: with the model's nominal load, and with ``controller.estimator`` (it
 defaults). Prints one row per run (final position and angle error, reached within 1 cm
 and 0.01 rad, violations, fallbacks, the mass estimate's error half way) and writes
 ``mass_study.png``: the final error against the mass error, both variants, one panel
-per team (reached runs filled, the others hollow), and ``rows.json``.
+per team (reached runs filled, the others hollow, violations at recorded points noted),
+and ``rows.json``.
 """
 
 from __future__ import annotations
@@ -67,8 +68,20 @@ def plot(rows: list[dict], teams: list[str], path: Path) -> Path:
             ax.plot(x, y, color=colour, lw=1, label=label)
             for r, yk in zip(mine, y, strict=True):
                 ax.plot(r["mass error %"], yk, "o", color=colour, mfc=colour if r["reached"] else "white")
+                if r["violations"]:
+                    ax.annotate(
+                        f"{r['violations']} violated",
+                        (r["mass error %"], yk),
+                        textcoords="offset points",
+                        xytext=(0, 7),
+                        ha="center",
+                        fontsize=7,
+                        color=colour,
+                    )
         ax.axhline(0.01, color="0.4", ls="--", lw=1, label="goal tolerance 1 cm")
         ax.set_yscale("log")
+        low, high = ax.get_ylim()
+        ax.set_ylim(low, high * 10)  # room for the notes above the highest points
         ax.set_xlabel("plant's object mass against the model's [%]")
         ax.set_ylabel("final position error [m]")
         ax.set_title(f"{team}: where the team ends (filled: reached)")
