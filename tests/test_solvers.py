@@ -76,18 +76,23 @@ def test_rti_corrects_or_rejects_an_inadmissible_first_interval(problem):
     assert sol.iterations == 3
 
 
-def test_rti_never_applies_an_iterate_far_from_feasible(problem):
+@pytest.mark.parametrize("rescue, done", [("ipopt", "Solve_Succeeded"), ("sqp", "converged")])
+def test_rti_never_applies_an_iterate_far_from_feasible(problem, rescue, done):
     """An rti step whose iterate violates the model's constraints beyond violation_tol is not
-    applied: the sample is solved to convergence instead (on the softened OCP, here feasible: a
-    success), or, with hard constraints only, reported as failed."""
+    applied: the sample is solved to convergence instead by the rescue back-end (on the
+    softened OCP, here feasible: a success, the plan ipopt finds), or, with hard constraints
+    only, reported as failed."""
     sc, ocp, x0, reference = problem
     x1 = x0.copy()
     x1[sc.system.m : 2 * sc.system.m] += 0.05
-    rti = make_backend("rti", ocp, {"violation_tol": 1e-12})
+    rti = make_backend("rti", ocp, {"violation_tol": 1e-12, "rescue": rescue})
     rti.solve(x0, ocp.initial_guess(x0), None)
     sol = rti.solve(x1, ocp.shifted_guess(reference.w, x1), None)
-    assert sol.success and sol.status.startswith("rti step inadmissible, OCP solved: converged")
+    assert sol.success and sol.status == f"rti step inadmissible, OCP solved by {rescue}: {done}"
     assert sol.iterations > 1
+    if rescue == "ipopt":  # the plan is the one ipopt alone finds from that warm start
+        solo = make_backend("ipopt", ocp, {}).solve(x1, ocp.shifted_guess(reference.w, x1), None)
+        assert np.allclose(sol.w, solo.w, atol=1e-8)
     p = sc.problem
     hard = OptimalControlProblem(p.system, replace(p.config, soft=False), p.situation, p.obstacle_names)
     rti = make_backend("rti", hard, {"violation_tol": 1e-12})

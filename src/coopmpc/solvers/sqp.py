@@ -32,8 +32,9 @@ Softened constraints (the OCP's :class:`~coopmpc.ocp.SoftConstraints`): ``sqp`` 
 the hard QP at every iteration and, once one is infeasible, goes on with the softened QP
 (elastic mode, :meth:`_SqpBase.converge`). ``rti`` takes its one hard step; when that QP is
 infeasible, or the step leaves the model's constraints violated beyond ``violation_tol``,
-it solves the sample's softened OCP to convergence instead (:meth:`RtiBackend.softened`):
-one softened step from a linearisation that admits no hard step is not a plan to apply.
+it solves the sample's softened OCP to convergence instead (:meth:`RtiBackend.softened`,
+with IPOPT unless ``rescue: sqp``): one softened step from a linearisation that admits no
+hard step is not a plan to apply.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from coopmpc.codegen import compile_function
 from coopmpc.ocp import OptimalControlProblem
-from coopmpc.solvers import BackendOptions, Solution, judged, register
+from coopmpc.solvers import Backend, BackendOptions, Solution, judged, register
 
 
 class HpipmOptions(BaseModel):
@@ -98,6 +99,11 @@ class SqpOptions(BackendOptions):
     max_corrections: int = Field(3, ge=0, description="rti: extra SQP steps per sample to keep it")
     softened_max_iter: int = Field(
         30, gt=0, description="rti: SQP iterations for a sample solved on the softened OCP; then it brakes"
+    )
+    rescue: Literal["ipopt", "sqp"] = Field(
+        "ipopt",
+        description="rti: what solves a sample whose hard step is inadmissible, on the softened OCP: ipopt "
+        "(interior point, built at the first such sample) or sqp (elastic SQP, softened_max_iter)",
     )
     regularization: float = Field(1e-6, ge=0, description="added to the QP Hessian")
     regularization_max: float = Field(1e4, gt=0, description="sqp: Levenberg-Marquardt bound")
@@ -497,20 +503,36 @@ class RtiBackend(_SqpBase):
     def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
         super().__init__(ocp, options, time_limit)
         self.initialised = False
+        self._rescue: Backend | None = None  # the rescue back-end, once a sample needed it
         self.last_feedback_time = float("nan")
         self.last_preparation_time = float("nan")
 
     def softened(self, x0: np.ndarray, w_guess: np.ndarray, start: float, prep: float) -> Solution:
         """The sample's linearised hard problem is infeasible, or its step leaves the model's
         constraints violated beyond ``violation_tol``: the softened OCP solved to convergence
-        (elastic SQP) from the warm start, within ``softened_max_iter`` iterations (a sample
-        that needs more brakes: real time matters more than this plan). One softened QP step
-        from a linearisation that admits no hard step is not a plan to trust (on random paper-1
-        scenes it asked for speeds 2-3 times their bounds); the converged one violates the
-        bounds least on the model."""
-        sol = self.converge(x0, np.array(w_guess, float), start, self.options["softened_max_iter"])
+        from the warm start. One softened QP step from a linearisation that admits no hard
+        step is not a plan to trust (on random paper-1 scenes it asked for speeds 2-3 times
+        their bounds); the converged one violates the bounds least on the model.
+
+        ``rescue: ipopt`` (the default) solves it with IPOPT, built at the first such sample
+        (compiled if this back-end is): where rti's steps stop being admissible the
+        Gauss-Newton SQP, which leaves out the constraints' curvature, often stalls too (on
+        random paper-2 scenes ``sqp`` itself ended 13 points beyond its bounds where ``ipopt``
+        arrived with none). ``rescue: sqp``: the elastic SQP of :meth:`converge` within
+        ``softened_max_iter`` iterations. Either way a sample the rescue cannot solve brakes."""
+        if self.options["rescue"] == "ipopt":
+            if self._rescue is None:
+                from coopmpc.solvers import make_backend  # registered before this module
+
+                self._rescue = make_backend(
+                    "ipopt", self.ocp, {"compile": self.options["compile"]}, self.time_limit
+                )
+            sol = self._rescue.solve(x0, np.array(w_guess, float), None)
+            sol.solve_time = time.perf_counter() - start
+        else:
+            sol = self.converge(x0, np.array(w_guess, float), start, self.options["softened_max_iter"])
         self.last_feedback_time = time.perf_counter() - prep
-        sol.status = f"rti step inadmissible, OCP solved: {sol.status}"
+        sol.status = f"rti step inadmissible, OCP solved by {self.options['rescue']}: {sol.status}"
         return sol
 
     def solve(self, x0: np.ndarray, w_guess: np.ndarray, lam_guess: np.ndarray | None) -> Solution:
