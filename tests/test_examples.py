@@ -28,3 +28,28 @@ def test_custom_scenario_runs(tmp_path):
     out = run_example("custom_scenario.py", "--duration", "0.3", "--out", str(tmp_path / "run"), cwd=tmp_path)
     assert "verdict" in out
     assert (tmp_path / "run" / "result.npz").exists()
+
+
+def test_every_example_scenario_builds():
+    import coopmpc
+
+    files = sorted(EXAMPLES.glob("*.yaml"))
+    assert files
+    for path in files:
+        coopmpc.build(coopmpc.load_scenario(str(path)))
+
+
+def test_the_unknown_load_example_estimates_the_load(tmp_path):
+    """examples/unknown-load.yaml as a user runs it: its plant differs from its model, and the
+    estimator is on and already knows the mass better after a second than the model did."""
+    done = subprocess.run(
+        [sys.executable, "-m", "coopmpc.cli", "run", str(EXAMPLES / "unknown-load.yaml"), "--solver", "rti",
+         "--duration", "1.0", "--out", str(tmp_path / "run"), "--quiet", "--no-plots"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert "mass estimate (plant's)" in done.stdout, done.stderr[-2000:]
+    import coopmpc
+
+    result = coopmpc.load_result(tmp_path / "run")
+    truth = result.meta["true_parameters"][0]
+    assert truth == 0.52 and abs(result.estimate[-1, 0] - truth) < abs(0.4 - truth)
