@@ -108,10 +108,11 @@ def main() -> int:
     args = parser.parse_args()
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-    rows = []
+    rows: list[dict] = []
+    stopped = False
     for team in args.team:
         rng = np.random.default_rng([args.seed, list(TEAMS).index(team)])
-        for k in range(args.scenes):
+        for k in range(args.scenes if not stopped else 0):
             sc = draw_scene(team, rng, k)
             if k < args.first:
                 continue
@@ -120,6 +121,7 @@ def main() -> int:
             result = coopmpc.simulate(sc, solver=args.solver, duration=args.duration, out_dir=out)
             if result.meta.get("signal"):  # Ctrl-C or SIGTERM: simulate kept the run; stop the study
                 print(f"stopped by {result.meta['signal']} in scene {k}", file=sys.stderr)
+                stopped = True
                 break
             m = compute_metrics(result)
             goal = np.asarray(sc.object_pose_des[:2]) - np.asarray(sc.object_pose0[:2])
