@@ -91,3 +91,22 @@ def test_warm_start_is_the_shifted_solution(ocp):
     plan = ctrl.plan.copy()
     ctrl.step(x)
     np.testing.assert_allclose(backend.guesses[1], ocp.shifted_guess(plan, x))
+
+
+def test_when_no_stop_keeps_the_bounds_the_best_next_sample_is_applied(ocp):
+    """The object moving at 1.6 m/s, past the bases' speed bound of 1 m/s: no braking rate
+    slows it inside the bound within the next sample. Then the candidate whose next sample
+    stays furthest inside (or least outside) is applied, the failed plan's first input
+    (here: holding) among them."""
+    m = ocp.system.m
+    x = X0.copy()
+    x[m] = 1.6
+    brake = Brake(ocp)
+    u_plan = np.clip(ocp.u_hold, ocp.u_lower, ocp.u_upper)
+    firsts = [brake._interval(x, brake.law(x, rate), 0.0)[1] for rate in brake.rates]
+    assert max(firsts) < 0  # every stop crosses a bound at once
+    firsts.append(brake._interval(x, u_plan, 0.0)[1])
+    chosen = brake.choose(x, u_plan)
+    assert np.isclose(chosen.margin, max(firsts))
+    assert (chosen.rate == 0.0) == (int(np.argmax(firsts)) == len(brake.rates))
+    assert brake.choose(X0, u_plan).rate > 0  # at rest a stop keeps every bound: it brakes

@@ -31,7 +31,9 @@ RATES = (0.5, 1.0, 2.0, 4.0)  # 1/s
 @dataclass(frozen=True)
 class Braking:
     """The braking action chosen at one sample: the input, the rate k, and the nearest
-    constraint along its predicted stop (name, relative margin; negative: violated)."""
+    constraint along its predicted stop (name, relative margin; negative: violated). Rate 0:
+    no stop stayed inside the bounds, and the failed plan's first input, whose next sample
+    did best, is applied (:meth:`Brake.choose`)."""
 
     u: np.ndarray
     rate: float
@@ -70,38 +72,64 @@ class Brake:
                 u = u_hold + 0.5 * (u - u_hold)
         return np.clip(u, ocp.u_lower, ocp.u_upper)
 
-    def predict(self, x: np.ndarray, rate: float) -> tuple[np.ndarray, float]:
-        """The smallest relative margin of any state constraint along the braking predicted
-        from x, and the row it belongs to (index)."""
+    def _interval(self, x: np.ndarray, u: np.ndarray, t: float) -> tuple[np.ndarray, float, int]:
+        """One sample from x with u on the model: the next state, and the smallest relative
+        margin of any state constraint at its substeps and its end, with its row."""
         ocp = self.ocp
         s, cs = ocp.situation, ocp.current_state_set
-        theta, h = s.theta, ocp.h
-        substeps = ocp.config.rk_substeps
+        h, substeps = ocp.h, ocp.config.rk_substeps
+        x_next, x_sub = (np.array(a) for a in ocp.F(x, u, s.theta))
         worst, row = np.inf, 0
+        for j, xs in enumerate([*x_sub.T, x_next.ravel()]):
+            tau = t + (j + 1) / substeps * h
+            env = obstacle_env(s.obstacle_center + tau * s.obstacle_velocity, s.obstacle_shape)
+            margins = cs.margins(cs(xs, env))
+            k = int(np.nanargmin(margins)) if np.any(np.isfinite(margins)) else 0
+            if not margins[k] >= worst:  # also catches NaN
+                worst, row = float(margins[k]), k
+        return x_next.ravel(), worst, row
+
+    def predict(self, x: np.ndarray, rate: float) -> tuple[float, int, float]:
+        """The smallest relative margin of any state constraint along the braking predicted
+        from x, the row it belongs to (index), and the smallest margin over the first sample."""
+        ocp = self.ocp
+        worst, row, first = np.inf, 0, np.nan
         t = 0.0
-        for _ in range(max(1, int(round(self.horizon / h)))):
-            u = self.law(x, rate)
-            x_next, x_sub = (np.array(a) for a in ocp.F(x, u, theta))
-            states = [*x_sub.T, x_next.ravel()]
-            for j, xs in enumerate(states):
-                tau = t + (j + 1) / substeps * h
-                env = obstacle_env(s.obstacle_center + tau * s.obstacle_velocity, s.obstacle_shape)
-                margins = cs.margins(cs(xs, env))
-                k = int(np.nanargmin(margins)) if np.any(np.isfinite(margins)) else 0
-                if not margins[k] >= worst:  # also catches NaN
-                    worst, row = float(margins[k]), k
-            x, t = x_next.ravel(), t + h
+        for _ in range(max(1, int(round(self.horizon / ocp.h)))):
+            x, margin, k = self._interval(x, self.law(x, rate), t)
+            first = margin if t == 0.0 else first
+            if not margin >= worst:
+                worst, row = margin, k
+            t += ocp.h
             if not np.all(np.isfinite(x)) or np.linalg.norm(x[ocp.system.m : 2 * ocp.system.m]) < 1e-4:
                 break
-        return worst, row
+        return worst, row, first
 
-    def choose(self, x: np.ndarray) -> Braking:
-        """The braking action whose predicted stop keeps the nearest constraint furthest inside."""
-        best: Braking | None = None
+    def choose(self, x: np.ndarray, plan_input: np.ndarray | None = None) -> Braking:
+        """The braking action whose predicted stop keeps the nearest constraint furthest inside.
+
+        Only stops whose first sample (the one applied now) keeps every bound are chosen
+        from. When no stop's first sample does (a state the law cannot slow inside the
+        bounds, for instance an arm whose joint speeds grow as the object slows), the next
+        sample matters most: the candidate whose first sample keeps its nearest constraint
+        furthest inside is applied, among the braking rates and ``plan_input`` (the first
+        input of the plan the failed solve left, if given, finite and in U; ``rate`` 0 in the
+        result)."""
+        ocp = self.ocp
+        names = ocp.current_state_set.names
+        options = []
         for rate in self.rates:
-            margin, row = self.predict(x, rate)
-            if best is None or margin > best.margin:
-                name = self.ocp.current_state_set.names[row]
-                best = Braking(self.law(x, rate), rate, name, margin)
-        assert best is not None
-        return best
+            margin, row, first = self.predict(x, rate)
+            options.append((margin, first, Braking(self.law(x, rate), rate, names[row], margin)))
+        admissible = [o for o in options if o[1] >= 0]  # whose next sample keeps every bound
+        if admissible:
+            return max(admissible, key=lambda o: o[0] if np.isfinite(o[0]) else -np.inf)[2]
+        if (
+            plan_input is not None
+            and np.all(np.isfinite(plan_input))
+            and np.all(plan_input >= ocp.u_lower)
+            and np.all(plan_input <= ocp.u_upper)
+        ):
+            _, first, row = self._interval(x, plan_input, 0.0)
+            options.append((first, first, Braking(np.array(plan_input, float), 0.0, names[row], first)))
+        return max(options, key=lambda o: o[1] if np.isfinite(o[1]) else -np.inf)[2]

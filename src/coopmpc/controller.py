@@ -210,7 +210,7 @@ class Controller:
         info.diagnosis = self.diagnose(x, sol)
         if not solved:
             if np.all(np.isfinite(x)):
-                braking = self.brake.choose(x)
+                braking = self.brake.choose(x, u)
                 info.u = braking.u
                 info.diagnosis["brake"] = {
                     "rate": braking.rate,

@@ -130,7 +130,12 @@ def first_failure(result: Result) -> str | None:
     if d.get("nearest"):
         line += "; nearest: " + ", ".join(f"{n} ({100 * v:.2g} %)" for n, v in d["nearest"][:2])
     if d.get("brake"):
-        line += f"; braked at {d['brake']['rate']:g}/s"
+        rate = d["brake"]["rate"]
+        line += (
+            f"; braked at {rate:g}/s"
+            if rate
+            else "; no stop stayed inside the bounds: applied the failed plan's first input"
+        )
     return line
 
 
