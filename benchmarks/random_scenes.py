@@ -103,6 +103,9 @@ def main() -> int:
     parser.add_argument(
         "--first", type=int, default=0, help="start at this scene (the earlier ones drawn, not run)"
     )
+    parser.add_argument(
+        "--only", type=int, nargs="+", help="run only these scenes (the others drawn, not run): a re-run"
+    )
     parser.add_argument("--duration", type=float, help="simulated time per scene (default: the team's)")
     parser.add_argument("--out", type=Path, help="keep every run's result and the rows (rows.json) here")
     args = parser.parse_args()
@@ -114,7 +117,7 @@ def main() -> int:
         rng = np.random.default_rng([args.seed, list(TEAMS).index(team)])
         for k in range(args.scenes if not stopped else 0):
             sc = draw_scene(team, rng, k)
-            if k < args.first:
+            if k < args.first or (args.only and k not in args.only):
                 continue
             out = args.out / sc.name if args.out else None
             wall = time.perf_counter()
