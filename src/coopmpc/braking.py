@@ -94,13 +94,12 @@ class Brake:
         from x, the row it belongs to (index), and the smallest margin over the first sample."""
         ocp = self.ocp
         worst, row, first = np.inf, 0, np.nan
-        t = 0.0
-        for _ in range(max(1, int(round(self.horizon / ocp.h)))):
-            x, margin, k = self._interval(x, self.law(x, rate), t)
-            first = margin if t == 0.0 else first
+        for step in range(max(1, int(round(self.horizon / ocp.h)))):
+            x, margin, k = self._interval(x, self.law(x, rate), step * ocp.h)
+            if step == 0:
+                first = margin
             if not margin >= worst:
                 worst, row = margin, k
-            t += ocp.h
             if not np.all(np.isfinite(x)) or np.linalg.norm(x[ocp.system.m : 2 * ocp.system.m]) < 1e-4:
                 break
         return worst, row, first

@@ -117,7 +117,6 @@ class LoadEstimator:
             "load_estimator_prediction", [x, u, th], [x_next, ca.jacobian(x_next, th)[:, self.index.tolist()]]
         )
         self._last: tuple[np.ndarray, np.ndarray] | None = None
-        self.innovation = np.zeros(nx)
 
     @property
     def estimate(self) -> np.ndarray:
@@ -149,7 +148,6 @@ class LoadEstimator:
             theta[0] = max(theta[0], 1e-3 * float(self.ocp.system.theta_nominal[0]))
         I_KH = np.eye(len(prior)) - K @ H
         self.P = I_KH @ P @ I_KH.T + K @ self.V @ K.T
-        self.innovation = y - np.asarray(self._predict(y_prev, u_prev, theta)[0]).ravel()
         self.theta = theta
         return self.theta.copy()
 

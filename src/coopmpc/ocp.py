@@ -456,7 +456,7 @@ class OptimalControlProblem:
         self.soft = SoftConstraints(self) if config.soft else None
         self.params = ParameterLayout(nx, nu, len(obstacle_names), self.soft.n if self.soft else 0)
         self.version = 0
-        self.cost_version = 0  # counts the changes of the cost (goal, weights, load) only
+        self.cost_version = 0  # counts the changes of the cost's weights Q, R, P only
         self.set_situation(situation)
         self.nlp, _, _, self.equality, self.ng_stage = self.transcribe(ca.SX)
         self.objective = ca.Function("J", [self.nlp["x"], self.nlp["p"]], [self.nlp["f"]])
@@ -500,11 +500,13 @@ class OptimalControlProblem:
             self.version += 1
             self._update_bounds()
             return
+        weights = (self.Q, self.R, self.P) if previous is not None else None
         self.x_des = np.asarray(situation.x_des, float)
         self.Q, self.R = np.diag(situation.Q_diag), np.diag(situation.R_diag)
         self.u_hold = system.holding_wrench(self.x_des, situation.theta)
         self.u_ref = self.u_hold if cfg.input_cost == "offset" else np.zeros(system.nu)
-        self.K: np.ndarray | None = None  # LQR gain of the terminal controller (P: riccati)
+        if cfg.terminal_weight != "riccati":
+            self.K: np.ndarray | None = None  # LQR gain of the terminal controller (P: riccati)
         if cfg.terminal_weight == "riccati":
             if cfg.input_cost != "offset":
                 raise ValueError(
@@ -521,7 +523,10 @@ class OptimalControlProblem:
         else:
             self.P = np.diag(situation.P_diag)
         self.version += 1
-        self.cost_version += 1
+        if weights is None or not all(
+            np.array_equal(old, new) for old, new in zip(weights, (self.Q, self.R, self.P), strict=True)
+        ):  # the cost's Hessian: a new goal or load alone leaves it (they enter p)
+            self.cost_version += 1
         self._update_bounds()
 
     def _riccati_current(self, previous: Situation | None, situation: Situation) -> bool:
