@@ -27,6 +27,7 @@ from coopmpc.constraints import (
     state_constraints,
 )
 from coopmpc.estimation import EstimatorSettings
+from coopmpc.guide import GuideSettings
 from coopmpc.object import Body, RigidObject
 from coopmpc.ocp import OcpConfig, OptimalControlProblem, Situation
 from coopmpc.robots import Chain, Joint, Link, UrdfError, base_joints, resolve_urdf, urdf_joints, urdf_links
@@ -62,6 +63,7 @@ class Problem:
     plant: PlantModel = field(default_factory=PlantModel)
     error_margin: tuple[float, int, float] = (2.0, 50, 0.05)  # the controller's PredictionErrorMargin
     estimator: EstimatorSettings | None = None  # the controller's LoadEstimator (None: none)
+    guide: GuideSettings | None = None  # the global guide (None: regulation to the goal)
 
     def ocp(self) -> OptimalControlProblem:
         """A new optimal control problem of this problem (its own copy of the situation)."""
@@ -300,6 +302,7 @@ def build(scenario: Scenario) -> Problem:
         plant=plant_model(scenario, system),
         error_margin=(ctrl.error_margin.factor, ctrl.error_margin.window, ctrl.error_margin.initial),
         estimator=_estimator_settings(scenario),
+        guide=None if ctrl.guide is None else GuideSettings(**ctrl.guide.model_dump()),
     )
     check_physics(problem)
     interrupts.check()  # a signal CasADi swallowed in its symbolic work stops the build here

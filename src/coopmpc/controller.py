@@ -30,6 +30,7 @@ import numpy as np
 from coopmpc.braking import Brake
 from coopmpc.constraints import COLLISION_KINDS, bound_scale, obstacle_env
 from coopmpc.estimation import LoadEstimator
+from coopmpc.guide import Guide
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.solvers import Backend, Solution
 
@@ -53,6 +54,7 @@ class StepInfo:
     diagnosis: dict[str, Any] = field(default_factory=dict)
     estimate: np.ndarray | None = None  # the load estimator's, when there is one (and its std)
     estimate_std: np.ndarray | None = None
+    reference_time: float = float("nan")  # the guide's reference time tau tracked (NaN: no guide)
 
 
 class PredictionErrorMargin:
@@ -119,6 +121,8 @@ class Controller:
     prediction error of the last sample has been measured with the estimate then in force
     (so the margin covers the error the estimate left); the goal's holding wrench u_des and
     the terminal weight follow the estimated load.
+    ``guide``: a :class:`~coopmpc.guide.Guide` whose reference the cost tracks over the
+    horizon (set before each solve); None regulates to the goal.
     """
 
     def __init__(
@@ -127,12 +131,14 @@ class Controller:
         backend: Backend,
         error_margin: tuple[float, int, float] = (2.0, 50, 0.05),
         estimator: LoadEstimator | None = None,
+        guide: Guide | None = None,
     ) -> None:
         self.ocp = ocp
         self.backend = backend
         self.brake = Brake(ocp)
         self.margin = PredictionErrorMargin(ocp, *error_margin)
         self.estimator = estimator
+        self.guide = guide
         self.plan: np.ndarray | None = None  # last applied plan's w
         self.lam: np.ndarray | None = None
         self.plan_age = 0  # samples since the plan was computed (its input index now)
@@ -187,6 +193,7 @@ class Controller:
             ocp.set_parameters(state_margin=margin)
         if self.estimator is not None:
             ocp.set_parameters(theta=self.estimator.observe(x))
+        tau = None if self.guide is None else self.guide.update(x)
         guess, lam = self._guess(x)
         sol = self.backend.solve(x, guess, lam)
         u = ocp.layout.unpack(sol.w)[1][0]
@@ -203,6 +210,7 @@ class Controller:
             sol.objective,
             softened=sol.softened and solved,
             slack=sol.max_slack,
+            reference_time=np.nan if tau is None else tau,
         )
         if info.success:
             self._applied(x, info)

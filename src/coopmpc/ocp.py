@@ -27,7 +27,9 @@ linearised at the goal (``P: riccati``, see :func:`riccati_terminal_weight`), or
 given; an optional terminal set ``e^T P e <= terminal_alpha``.
 
 Runtime parameters. The NLP is symbolic in ``p`` (:class:`ParameterLayout`): the
-measured state, the goal ``x_des`` and what follows from it (``u_ref``, ``P``), the
+measured state, the reference the cost tracks at every node (``x_ref``, ``u_ref``: the goal
+``x_des`` and its holding wrench when regulating, or a guide's reference, see
+:meth:`OptimalControlProblem.set_reference`), the terminal weight ``P``, the
 weights, the object's inertial parameters theta, the barrier's gamma and every
 obstacle's centre, velocity and inverse shape; the obstacles' centres are predicted
 along the horizon, ``c + v tau``. The bounds are numbers passed with each solve. So a
@@ -382,11 +384,11 @@ def _same(a: object, b: object) -> bool:
 class ParameterLayout:
     """Where each runtime parameter sits in p (see the module docstring)."""
 
-    def __init__(self, nx: int, nu: int, n_obstacles: int, n_slacks: int = 0) -> None:
+    def __init__(self, nx: int, nu: int, N: int, n_obstacles: int, n_slacks: int = 0) -> None:
         sizes = {
             "x0": nx,
-            "x_des": nx,
-            "u_ref": nu,
+            "x_ref": (N + 1) * nx,  # the state the cost tracks at each node (the goal when regulating)
+            "u_ref": N * nu,  # the input it tracks on each interval
             "Q": nx,
             "R": nu,
             "P": nx * nx,
@@ -454,7 +456,8 @@ class OptimalControlProblem:
         )
         self._blocks: dict[int, list[RowBlock]] = {}  # _stage_blocks, per stage (the structure)
         self.soft = SoftConstraints(self) if config.soft else None
-        self.params = ParameterLayout(nx, nu, len(obstacle_names), self.soft.n if self.soft else 0)
+        self.params = ParameterLayout(nx, nu, N, len(obstacle_names), self.soft.n if self.soft else 0)
+        self.reference: tuple[np.ndarray, np.ndarray] | None = None  # see set_reference
         self.version = 0
         self.cost_version = 0  # counts the changes of the cost's weights Q, R, P only
         self.set_situation(situation)
@@ -601,10 +604,41 @@ class OptimalControlProblem:
         }
         self.set_situation(replace(s, limits=s.limits.changed(**limit_keys), **values))
 
+    def set_reference(self, X: np.ndarray | None, U: np.ndarray | None = None) -> None:
+        """Track a reference over the horizon: the states X (N+1, nx) at the nodes and the inputs
+        U (N, nu) on the intervals (default: the goal's holding wrench); None regulates to the
+        goal again (the paper's cost). The terminal cost (and the terminal set) centre on X[N].
+        Numbers only: no rebuild, no change of the cost's Hessian; called at every sample by a
+        :class:`~coopmpc.guide.Guide`."""
+        if X is None:
+            self.reference = None
+        else:
+            nx, nu, N = self.system.nx, self.system.nu, self.N
+            X = np.asarray(X, float)
+            U = np.tile(self.u_ref, (N, 1)) if U is None else np.asarray(U, float)
+            if X.shape != (N + 1, nx) or U.shape != (N, nu):
+                raise ValueError(
+                    f"a reference needs X of shape {(N + 1, nx)} and U of shape {(N, nu)}; got "
+                    f"{X.shape} and {U.shape}"
+                )
+            if not self.config.parametric:
+                raise ValueError(
+                    "this OCP has its situation compiled in (parametric: false): a reference cannot be "
+                    "tracked; set controller.parametric: true"
+                )
+            if self.config.input_cost == "absolute":  # the paper as printed penalises u itself
+                U = np.zeros_like(U)
+            self.reference = (X, U)
+        self.p_situation = self._all_situation_parameters()
+
     def parameters(self, x0: np.ndarray) -> np.ndarray:
         """p for a measured state, in the current situation (everything but x0 kept from the last
         change of the situation: the solvers call this at every sample)."""
         return np.concatenate([np.asarray(x0, float), self.p_situation])
+
+    def _all_situation_parameters(self) -> np.ndarray:
+        """p after x0: the situation's entries, the slacks' scales and rho."""
+        return np.concatenate([self._situation_parameters(), self.slack_scale, [self.situation.slack_weight]])
 
     def _situation_parameters(self) -> np.ndarray:
         """The entries of p after x0 (:class:`ParameterLayout`), from the current situation."""
@@ -613,10 +647,14 @@ class OptimalControlProblem:
             np.r_[c, v, np.linalg.inv(P).ravel()]
             for c, v, P in zip(s.obstacle_center, s.obstacle_velocity, s.obstacle_shape, strict=True)
         ]
+        if self.reference is None:  # regulation to the goal: every node's reference is x_des
+            x_ref, u_ref = np.tile(self.x_des, self.N + 1), np.tile(self.u_ref, self.N)
+        else:
+            x_ref, u_ref = (r.ravel() for r in self.reference)
         return np.concatenate(
             [
-                self.x_des,
-                self.u_ref,
+                x_ref,
+                u_ref,
                 np.asarray(s.Q_diag, float),
                 np.asarray(s.R_diag, float),
                 self.P.ravel(),
@@ -686,7 +724,9 @@ class OptimalControlProblem:
         p_in = sym.sym("p", self.params.size)
         p = p_in if cfg.parametric else ca.vertcat(p_in[:nx], ca.DM(self.parameters(self.x_des)[nx:]))
         P_ = self.params
-        x0, xd, ur = p[P_["x0"]], p[P_["x_des"]], p[P_["u_ref"]]
+        x0 = p[P_["x0"]]
+        x_ref = ca.reshape(p[P_["x_ref"]], nx, N + 1)
+        u_ref = ca.reshape(p[P_["u_ref"]], self.system.nu, N)
         q_w, r_w, Pm = p[P_["Q"]], p[P_["R"]], ca.reshape(p[P_["P"]], nx, nx)
         theta, gamma = p[P_["theta"]], p[P_["gamma"]]
         Xs = [W[layout.x_index(k)] for k in range(N + 1)]
@@ -707,7 +747,7 @@ class OptimalControlProblem:
                 elif block.tag == "torque":
                     expr = self.torque_set.function(Xs[k], Us[k])
                 elif block.tag == "terminal":
-                    eN = x_next - xd
+                    eN = x_next - x_ref[:, N]
                     expr = eN.T @ Pm @ eN
                 else:
                     g_j = g_fn(states[block.j - 1], P_.obstacle_env(p, (k + block.j / substeps) * self.h))
@@ -719,10 +759,10 @@ class OptimalControlProblem:
                 stage.append(expr)
             rows += stage
             ng_stage.append(sum(e.shape[0] for e in stage[1:]))
-            e, du = Xs[k] - xd, Us[k] - ur
+            e, du = Xs[k] - x_ref[:, k], Us[k] - u_ref[:, k]
             J += self.h * (ca.dot(q_w, e * e) + ca.dot(r_w, du * du))
         ng_stage.append(0)
-        eN = Xs[N] - xd
+        eN = Xs[N] - x_ref[:, N]
         J += eN.T @ Pm @ eN
         g = ca.vertcat(*rows)
         eq = [b.tag == "zero" for k in range(N) for b in self._stage_blocks(k) for _ in b.names]
@@ -789,9 +829,7 @@ class OptimalControlProblem:
             )
             self.slack_scale = np.zeros(0) if self.soft is None else self.soft.scales(self.current_state_set)
         self.lbg, self.ubg = self._bounds()
-        self.p_situation = np.concatenate(
-            [self._situation_parameters(), self.slack_scale, [self.situation.slack_weight]]
-        )
+        self.p_situation = self._all_situation_parameters()
         u_lo, u_hi = self.u_lower, self.u_upper
         lbw, ubw = np.full(self.layout.nw, -np.inf), np.full(self.layout.nw, np.inf)
         for k in range(self.N):

@@ -5,7 +5,8 @@ Z obstacles, C state constraint rows, T torque rows):
 ``t`` (K), ``x`` (K, nx), ``object_pose`` (K, 6), ``object_velocity`` (K, 6), ``q`` (K, n),
 ``ee_pose`` (K, N, 6), ``t_sample`` (S), ``u`` (S, nu), ``solve_time`` (S),
 ``solver_status`` (S), ``fallback`` (S, the controller braked), ``softened`` (S, the plan
-needed slack), ``slack`` (S, its largest slack relative to the bound), ``estimate`` and
+needed slack), ``slack`` (S, its largest slack relative to the bound), ``reference_time`` (S, the guide's
+reference time tau the cost tracked from; NaN without a guide), ``estimate`` and
 ``estimate_std`` (S, E: the load estimator's estimates of the parameters named in
 ``meta['estimated_parameters']`` after each sample's measurement, and their standard
 deviations; E = 0 without an estimator), ``iterations`` (S),
@@ -17,7 +18,9 @@ delayed), ``x_measured`` (S, nx, what the controller saw), ``disturbance`` (S, 6
 (K, C), ``det_JJt`` (K, N), ``qdot`` (K, n), ``grasp_residual`` (K, 7 N), and ``meta``, a
 JSON string (the scenario as built, solver, version, layout, constraint and pair names,
 wall time, completeness, and ``diagnosis``: for every softened or fallback sample its
-time, status, slack, most relaxed rows, nearest constraints and braking action).
+time, status, slack, most relaxed rows, nearest constraints and braking action; ``guide``
+with a guide: its settings, every reference taken (when, its path, its object poses,
+planning and optimisation figures) and every replan asked).
 """
 
 from __future__ import annotations
@@ -58,6 +61,7 @@ PER_SAMPLE = (
     "fallback",
     "softened",
     "slack",
+    "reference_time",
     "estimate",
     "estimate_std",
     "iterations",
@@ -73,6 +77,7 @@ ARRAYS = ("t", "t_sample", *PER_POINT, *PER_SAMPLE)
 ADDED = {
     "softened": lambda S: np.zeros(S, bool),
     "slack": lambda S: np.zeros(S),
+    "reference_time": lambda S: np.full(S, np.nan),
     "estimate": lambda S: np.zeros((S, 0)),
     "estimate_std": lambda S: np.zeros((S, 0)),
 }

@@ -347,6 +347,26 @@ class EstimatorSpec(Strict):
         return self
 
 
+class GuideSpec(Strict):
+    """The global guide (docs/guide.md): a planned, optimised reference the NMPC tracks."""
+
+    planner: Literal["rrtconnect", "rrtstar", "informedrrtstar", "prmstar", "bitstar"] = Field(
+        "rrtconnect", description="OMPL's geometric planner"
+    )
+    time_limit: float = Field(5.0, gt=0, le=3600, description="planning time [s]")
+    resolution: float = Field(0.05, gt=0, le=10, description="distance between collision checks [m]")
+    replan_after: float = Field(
+        5.0, ge=0, le=1e4, description="simulated time without progress before replanning [s]; 0: never"
+    )
+    inflation: float = Field(1.1, ge=1, le=3, description="factor the ellipsoids are grown by for the path")
+    speed: float | None = Field(
+        None, gt=0, le=100, description="object speed along the path [m/s]; null: half the slowest base"
+    )
+    interval: float = Field(0.5, gt=0, le=10, description="the reference's interval [s]")
+    deviation: float = Field(1.0, gt=0, le=1e3, description="distance from the reference that replans [m]")
+    seed: int = Field(0, ge=0, description="seed of the planner's random numbers")
+
+
 class ControllerSpec(Strict):
     """Sampled-data NMPC settings."""
 
@@ -393,12 +413,17 @@ class ControllerSpec(Strict):
         "(offset-free under a wrong mass or a push); null: the model's nominal load",
     )
 
+    guide: GuideSpec | None = Field(
+        None,
+        description="plan a way round the obstacles before the run and track it (docs/guide.md); "
+        "null: the paper's regulation to the goal",
+    )
+
     @model_validator(mode="after")
     def _estimator_parametric(self) -> ControllerSpec:
-        if self.estimator is not None and not self.parametric:
-            raise ValueError(
-                "estimator: the estimated load changes the OCP at every sample, which needs parametric: true"
-            )
+        for name in ("estimator", "guide"):
+            if getattr(self, name) is not None and not self.parametric:
+                raise ValueError(f"{name}: it changes the OCP at every sample, which needs parametric: true")
         return self
 
     @model_validator(mode="after")
@@ -539,6 +564,11 @@ class Scenario(Strict):
             dup = sorted({n for n in group if group.count(n) > 1})
             if dup:
                 raise ValueError(f"{label}: the names {dup} are used more than once; give each a unique name")
+        if self.controller.guide is not None and not {"x", "y"} <= set(self.task):
+            raise ValueError(
+                f"controller.guide plans the object's position in the plane: the task {self.task} needs x "
+                "and y; set controller.guide: null"
+            )
         nu = m * len(self.agents)
         w = self.controller.weights
         for key, size in (("Q", 2 * m + self.nq), ("R", nu), ("P", 2 * m + self.nq)):

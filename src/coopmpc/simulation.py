@@ -29,6 +29,7 @@ from coopmpc import __version__, interrupts
 from coopmpc.constraints import collision_pairs, obstacle_env, pair_name
 from coopmpc.controller import Controller, StepInfo
 from coopmpc.estimation import LoadEstimator
+from coopmpc.guide import Guide, GuideContext, plan_reference
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.result import Result
 from coopmpc.solvers import make_backend
@@ -249,6 +250,7 @@ class _Recorder:
         self.state_bounds: list[tuple[np.ndarray, np.ndarray]] = []  # per sample (the limits in force)
         self.torque: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (tau, lower, upper)
         self.plant_side: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # measured, applied, push
+        self.guide: Guide | None = None
 
     def sample(
         self,
@@ -326,6 +328,7 @@ class _Recorder:
             "fallback": np.array([i.fallback for i in infos], bool),
             "softened": np.array([i.softened for i in infos], bool),
             "slack": np.array([i.slack for i in infos], float),
+            "reference_time": np.array([i.reference_time for i in infos], float),
             **{
                 key: np.array([getattr(i, key) for i in infos], float).reshape(S, -1)
                 if self.meta["estimated_parameters"] and S
@@ -363,6 +366,7 @@ class _Recorder:
         ]
         meta = {
             **self.meta,
+            **({} if self.guide is None else {"guide": self.guide.summary()}),
             "diagnosis": diagnosis,
             "complete": complete,
             "status": status,
@@ -430,7 +434,11 @@ def _run(
     base_options = problem.solver_options if solver == problem.solver else {}
     backend = make_backend(solver, ocp, {**base_options, **(solver_options or {})}, problem.time_limit)
     estimator = None if problem.estimator is None else LoadEstimator(ocp, problem.estimator)
-    controller = Controller(ocp, backend, problem.error_margin, estimator)
+    guide = None
+    if problem.guide is not None:  # no way found: NoPathError, before the run
+        context = GuideContext.of(problem, problem.guide)
+        guide = Guide(context, ocp, plan_reference(context, problem.x0))
+    controller = Controller(ocp, backend, problem.error_margin, estimator, guide)
     interrupts.check()  # a signal CasADi swallowed while building (an nlpsol's set-up) stops here
     truth = problem.plant
     plant = make_plant(truth, system, problem.situation.theta)
@@ -471,6 +479,7 @@ def _run(
         "build_time": time.perf_counter() - wall0,
     }
     rec = _Recorder(problem, ocp, world, meta)
+    rec.guide = guide
     x = problem.x0.copy()
     rec.t.append(0.0)
     rec.x.append(x)
@@ -519,6 +528,9 @@ def _run(
         )
     except Exception as e:  # noqa: BLE001 - any failure must still leave a result
         status = f"failed: {type(e).__name__}: {e}"
+    finally:
+        if guide is not None:
+            guide.close()
     if nan.count:
         meta["nan_warnings"] = {"count": nan.count, "first": nan.first, "t_first": nan.t_first}
         print(nan.summary(), file=sys.stderr)

@@ -1,0 +1,604 @@
+"""The global guide: a collision-free way for the whole team from start to goal, made into a
+dynamically feasible reference that the short-horizon NMPC tracks (docs/guide.md).
+
+The NMPC sees T_p = 0.3-0.5 s ahead and has no notion of a way round an obstacle; the paper's
+convergence result (Theorem 1) holds only from states where its problem is feasible. The
+guide supplies the missing global view in three steps:
+
+1. **Path** (:func:`plan_path`): a sampling-based planner of OMPL over the object's position
+   in the plane. Each position places the whole team (:class:`Placement`: the start's
+   formation moved with the object, the rest of the pose interpolated from start to goal,
+   the joints by the coupled inverse kinematics), and a position is free when every state
+   constraint of the OCP holds there at rest (the exact ellipsoid test of every collision
+   pair, grown by ``inflation``, the joint, singularity and Euler-angle bounds).
+2. **Reference** (:func:`optimise_reference`): the path timed by a trapezoidal speed profile,
+   then a long-horizon OCP on the same model (the coarse interval ``interval``, every
+   constraint) solved by ``ipopt`` from the timed path: x_ref(t), u_ref(t).
+3. **Tracking** (:class:`Guide`): at every sample the OCP's cost tracks the reference over
+   its horizon (:meth:`~coopmpc.ocp.OptimalControlProblem.set_reference`, parameters only),
+   the reference's clock waits for the team when it lags, and past the reference's end the
+   cost is the paper's regulation to the goal. When the team stops making progress, leaves
+   the reference or an obstacle moves onto it, a new guide is planned from the current state
+   in a background process while the loop goes on, and taken when ready.
+
+When no path is found (:class:`NoPathError`), the error names the obstacles that block the
+way, found by planning again without each of them.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from coopmpc.constraints import COLLISION_KINDS, ConstraintSet, collision_pairs, obstacle_env
+from coopmpc.ocp import OcpConfig, OptimalControlProblem, Situation
+from coopmpc.scenario import ScenarioError
+from coopmpc.system import System
+
+if TYPE_CHECKING:
+    from coopmpc.build import Problem
+
+_SEEDED = False
+
+#: The planners offered by name (OMPL's geometric planners).
+PLANNERS = ("rrtconnect", "rrtstar", "informedrrtstar", "prmstar", "bitstar")
+
+
+@dataclass(frozen=True)
+class GuideSettings:
+    """The guide's options (scenario ``guide:``, docs/guide.md).
+
+    ``planner`` one of :data:`PLANNERS`; ``time_limit`` s of planning (the asymptotically
+    optimal planners use all of it, ``rrtconnect`` stops at its first path); ``resolution`` m
+    between the collision checks along a path; ``replan_after`` s of simulated time without
+    progress before a new guide is planned (0: never); ``inflation`` the factor every body and
+    obstacle ellipsoid is grown by for the path and the reference (at most what the start and
+    goal leave); ``speed`` m/s of the object along the path (None: half the slowest base
+    speed bound); ``interval`` s, the reference's coarse interval; ``deviation`` m from the
+    reference that asks for a new guide; ``seed`` of the planner's random numbers.
+    """
+
+    planner: str = "rrtconnect"
+    time_limit: float = 5.0
+    resolution: float = 0.05
+    replan_after: float = 5.0
+    inflation: float = 1.1
+    speed: float | None = None
+    interval: float = 0.5
+    deviation: float = 1.0
+    seed: int = 0
+
+
+class NoPathError(ScenarioError):
+    """No collision-free way for the team was found; the message names what blocks it (raised
+    before the run: nothing is computed that would be lost)."""
+
+
+@dataclass
+class GuideContext:
+    """What planning needs of a problem (a plain bundle, inherited by a replanning process)."""
+
+    system: System
+    config: OcpConfig
+    situation: Situation
+    obstacle_names: list[str]
+    state_set: ConstraintSet
+    x_goal: np.ndarray
+    q_start: np.ndarray  # the formation the team keeps (the start's)
+    pose_start: np.ndarray
+    settings: GuideSettings
+
+    @classmethod
+    def of(cls, problem: Problem, settings: GuideSettings) -> GuideContext:
+        m = problem.system.m
+        return cls(
+            problem.system,
+            problem.config,
+            problem.situation,
+            list(problem.obstacle_names),
+            problem.state_set,
+            problem.x_des.copy(),
+            problem.x0[2 * m :].copy(),
+            problem.x0[:m].copy(),
+            settings,
+        )
+
+
+# ---------------------------------------------------------------------------- placing the team
+class Placement:
+    """The team's state at rest for an object position (x, y) in the plane.
+
+    The other pose coordinates go from the start's to the goal's with the position's progress
+    s along the straight line from start to goal; the joints start from the formation at the
+    start moved with the object (the bases' x and y joints shifted) and are made exact by the
+    coupled inverse kinematics (:meth:`~coopmpc.system.System.inverse_kinematics`).
+    """
+
+    def __init__(self, ctx: GuideContext, start_xy: np.ndarray) -> None:
+        system = ctx.system
+        self.system = system
+        self.ix, self.iy = system.task.index("x"), system.task.index("y")
+        m = system.m
+        self.pose_goal, self.q_goal = ctx.x_goal[:m], ctx.x_goal[2 * m :]
+        self.pose_start, self.q_start = ctx.pose_start, ctx.q_start
+        self.start_xy = np.asarray(start_xy, float)
+        names = [f"{a.name}.{j}" for a in system.agents for j in a.chain.joint_names]
+        self.shift = {axis: [k for k, n in enumerate(names) if n.endswith(f".base_{axis}")] for axis in "xy"}
+
+    def progress(self, xy: np.ndarray) -> float:
+        """s in [0, 1]: how far along the straight line from start to goal xy lies."""
+        d = self.pose_goal[[self.ix, self.iy]] - self.start_xy
+        return float(np.clip(np.dot(xy - self.start_xy, d) / max(d @ d, 1e-12), 0.0, 1.0))
+
+    def pose(self, xy: np.ndarray) -> np.ndarray:
+        s = self.progress(xy)
+        pose = self.pose_start + s * (self.pose_goal - self.pose_start)
+        pose[self.ix], pose[self.iy] = xy
+        return pose
+
+    def state(self, xy: np.ndarray, q_seed: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """(x at rest, inverse kinematics residual) at the object position xy."""
+        xy = np.asarray(xy, float)
+        pose = self.pose(xy)
+        if q_seed is None:
+            s = self.progress(xy)
+            q_seed = self.q_start + s * (self.q_goal - self.q_start)
+            for axis, rows in self.shift.items():
+                i = self.ix if axis == "x" else self.iy
+                q_seed[rows] = self.q_start[rows] + pose[i] - self.pose_start[i]
+        q, residual = self.system.inverse_kinematics(pose, q_seed)
+        return self.system.state(pose, np.zeros(self.system.m), q), residual
+
+
+class FreeSpace:
+    """Whether the team placed at an object position meets every state constraint, and which
+    obstacle (or bound) stops it where it does not (counted, for :class:`NoPathError`)."""
+
+    def __init__(self, ctx: GuideContext, placement: Placement, centers: np.ndarray, ends: list[np.ndarray]):
+        s = ctx.situation
+        self.placement = placement
+        self.cs = ctx.state_set.with_limits(ctx.system, s.limits)
+        self.env = obstacle_env(centers, s.obstacle_shape)
+        lo, hi = self.cs.tightened(s.limits.backoff)
+        collision = np.array([k in COLLISION_KINDS for k in self.cs.kinds])
+        wanted = ctx.settings.inflation**2 - 1  # h = F* - 1 >= wanted: disjoint when grown by inflation
+        at_ends = np.min([self.cs(x, self.env) for x in ends], axis=0)
+        # never ask more clearance than the start and the goal have
+        lo[collision] = np.minimum(wanted, 0.5 * np.maximum(at_ends[collision], 0.0))
+        self.lower, self.upper = lo, hi
+        pairs = collision_pairs(ctx.system.n_agents, len(ctx.obstacle_names))
+        self.blocker = [ctx.obstacle_names[pair[3]] if pair[3] is not None else None for pair in pairs] + [
+            None
+        ] * (len(lo) - len(pairs))
+        self.blocked: dict[str, int] = {}
+        self.checks = 0
+        self.ignored: set[str] = set()
+
+    def free(self, xy: np.ndarray) -> bool:
+        self.checks += 1
+        x, residual = self.placement.state(xy)
+        if residual > 1e-9:
+            self._count("the grasps (no joints hold the object there)")
+            return False
+        g = self.cs(x, self.env)
+        bad = (g < self.lower) | (g > self.upper)
+        for k in np.nonzero(bad)[0]:
+            name = self.blocker[k]
+            if name is None or name not in self.ignored:
+                self._count(name if name is not None else self.cs.names[k])
+                return False
+        return True
+
+    def _count(self, what: str) -> None:
+        self.blocked[what] = self.blocked.get(what, 0) + 1
+
+
+# ---------------------------------------------------------------------------- the path
+@dataclass
+class GuidePath:
+    """A collision-free polyline of object positions (n, 2), densified at ``resolution``."""
+
+    xy: np.ndarray
+    plan_time: float
+    planner: str
+    checks: int
+
+    @property
+    def length(self) -> float:
+        return float(np.sum(np.linalg.norm(np.diff(self.xy, axis=0), axis=1)))
+
+
+def _planning_box(start: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the planner searches: the box of start and goal grown by half their distance, at
+    least 4 m."""
+    margin = max(4.0, 0.5 * float(np.linalg.norm(goal - start)))
+    return np.minimum(start, goal) - margin, np.maximum(start, goal) + margin
+
+
+def _search(
+    space_check: FreeSpace, start: np.ndarray, goal: np.ndarray, settings: GuideSettings, time_limit: float
+) -> np.ndarray | None:
+    """One OMPL query: the simplified path's vertices (n, 2), or None."""
+    from ompl import base as ob
+    from ompl import geometric as og
+    from ompl import util as ou
+
+    ou.setLogLevel(ou.LogLevel.LOG_NONE)
+    global _SEEDED
+    if not _SEEDED:  # OMPL takes its seed once per process, before its first random number
+        ou.RNG.setSeed(settings.seed + 1)
+        _SEEDED = True
+    space = ob.RealVectorStateSpace(2)
+    lo, hi = _planning_box(start, goal)
+    bounds = ob.RealVectorBounds(2)
+    for k in range(2):
+        bounds.setLow(k, float(lo[k]))
+        bounds.setHigh(k, float(hi[k]))
+    space.setBounds(bounds)
+    si = ob.SpaceInformation(space)
+    si.setStateValidityChecker(lambda s: space_check.free(np.array([s[0], s[1]])))
+    si.setStateValidityCheckingResolution(settings.resolution / space.getMaximumExtent())
+    si.setup()
+    a, b = space.allocState(), space.allocState()
+    space.copyFromReals(a, [float(v) for v in start])
+    space.copyFromReals(b, [float(v) for v in goal])
+    pdef = ob.ProblemDefinition(si)
+    pdef.setStartAndGoalStates(a, b)
+    planner = {
+        "rrtconnect": og.RRTConnect,
+        "rrtstar": og.RRTstar,
+        "informedrrtstar": og.InformedRRTstar,
+        "prmstar": og.PRMstar,
+        "bitstar": og.BITstar,
+    }[settings.planner](si)
+    planner.setProblemDefinition(pdef)
+    planner.setup()
+    planner.solve(float(time_limit))
+    if not pdef.hasExactSolution():
+        return None
+    path = pdef.getSolutionPath()
+    og.PathSimplifier(si).simplifyMax(path)
+    return np.array([[path.getState(i)[0], path.getState(i)[1]] for i in range(path.getStateCount())])
+
+
+def _densified(vertices: np.ndarray, step: float) -> np.ndarray:
+    """The polyline through the vertices with points at most ``step`` apart."""
+    out = [vertices[0]]
+    for a, b in zip(vertices[:-1], vertices[1:], strict=True):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
+        out += [a + (b - a) * (i / n) for i in range(1, n + 1)]
+    return np.array(out)
+
+
+def plan_path(ctx: GuideContext, x_start: np.ndarray, centers: np.ndarray | None = None) -> GuidePath:
+    """A collision-free path of the object's position from the state x_start to the goal, the
+    obstacles at ``centers`` (default: the situation's). Raises :class:`NoPathError` naming
+    the obstacles that block the way (the ones without which a path is found)."""
+    settings = ctx.settings
+    if settings.planner not in PLANNERS:
+        raise NoPathError(f"guide.planner: {settings.planner!r} is none of {list(PLANNERS)}")
+    system = ctx.system
+    ix, iy = system.task.index("x"), system.task.index("y")
+    start, goal = x_start[[ix, iy]], ctx.x_goal[[ix, iy]]
+    placement = Placement(ctx, start)
+    centers = ctx.situation.obstacle_center if centers is None else centers
+    x_rest = system.state(x_start[: system.m], np.zeros(system.m), x_start[2 * system.m :])
+    space = FreeSpace(ctx, placement, centers, [x_rest, ctx.x_goal])
+    t0 = time.perf_counter()
+    vertices = _search(space, start, goal, settings, settings.time_limit)
+    elapsed = time.perf_counter() - t0
+    if vertices is not None:
+        return GuidePath(_densified(vertices, settings.resolution), elapsed, settings.planner, space.checks)
+    raise NoPathError(_blocking(ctx, space, start, goal, elapsed))
+
+
+def _blocking(
+    ctx: GuideContext, space: FreeSpace, start: np.ndarray, goal: np.ndarray, elapsed: float
+) -> str:
+    """Why no path: the obstacles without which one exists, else what stopped the search most."""
+    counted = sorted(space.blocked.items(), key=lambda kv: -kv[1])
+    obstacles = [name for name, _ in counted if name in ctx.obstacle_names][:3]
+    opened = []
+    for name in obstacles:
+        space.ignored = {name}
+        if _search(space, start, goal, ctx.settings, max(0.5, ctx.settings.time_limit / 4)) is not None:
+            opened.append(name)
+    space.ignored = set()
+    head = (
+        f"no collision-free way for the team from {np.round(start, 2).tolist()} to "
+        f"{np.round(goal, 2).tolist()} found in {elapsed:.1f} s ({ctx.settings.planner}, "
+        f"{space.checks} placements checked, bodies grown by {ctx.settings.inflation:g}): "
+    )
+    if opened:
+        return head + (
+            f"{' and '.join(opened)} block{'s' if len(opened) == 1 else ''} it (without "
+            f"{'it' if len(opened) == 1 else 'either'} a way exists). Move or shrink "
+            f"{'it' if len(opened) == 1 else 'one of them'}, or the goal; the run was not started"
+        )
+    top = ", ".join(f"{name} ({n} placements)" for name, n in counted[:3]) or "nothing (the search space)"
+    return head + (
+        f"the search was stopped most by {top}; no single obstacle opens a way (a corridor narrower "
+        f"than the team, or a goal walled in). Raise guide.time_limit if a way is likely; the run was "
+        f"not started"
+    )
+
+
+# ---------------------------------------------------------------------------- the reference
+@dataclass
+class Reference:
+    """A reference for the NMPC: states X (M+1, nx) at t_k = k h and inputs U (M, nu) on
+    the intervals; past t_M the goal, held by ``u_goal``."""
+
+    h: float
+    X: np.ndarray
+    U: np.ndarray
+    x_goal: np.ndarray
+    u_goal: np.ndarray
+    ix: int
+    iy: int
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def duration(self) -> float:
+        return self.h * (len(self.X) - 1)
+
+    def state(self, t: float) -> np.ndarray:
+        """x_ref(t), linear between the nodes, the goal past the end."""
+        if t >= self.duration:
+            return self.x_goal
+        k = int(np.floor(max(t, 0.0) / self.h))
+        a = max(t, 0.0) / self.h - k
+        return (1 - a) * self.X[k] + a * self.X[k + 1]
+
+    def input(self, t: float) -> np.ndarray:
+        """u_ref(t), constant on each interval, the goal's holding wrench past the end."""
+        if t >= self.duration:
+            return self.u_goal
+        return self.U[int(np.floor(max(t, 0.0) / self.h))]
+
+    def window(self, tau: float, N: int, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """(X (N+1, nx), U (N, nu)) over the horizon from reference time tau."""
+        X = np.array([self.state(tau + k * h) for k in range(N + 1)])
+        U = np.array([self.input(tau + k * h) for k in range(N)])
+        return X, U
+
+    def position(self, t: float) -> np.ndarray:
+        x = self.state(t)
+        return np.array([x[self.ix], x[self.iy]])
+
+    def nearest_time(self, xy: np.ndarray, lo: float, hi: float, step: float) -> float:
+        """The reference time in [lo, hi] whose position is nearest xy."""
+        ts = np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / step)) + 1))
+        d = [np.linalg.norm(self.position(t) - xy) for t in ts]
+        return float(ts[int(np.argmin(d))])
+
+
+def _timed(xy: np.ndarray, speed: float, accel: float, h: float, settle: float) -> np.ndarray:
+    """Positions at t_k = k h along the polyline, a trapezoidal speed profile (speed, accel),
+    then ``settle`` s at the end."""
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))]
+    L = s[-1]
+    ramp = min(speed / accel, np.sqrt(L / accel))  # the time to top speed (or to half way)
+    top = accel * ramp
+    cruise = max(L - accel * ramp**2, 0.0) / top if top > 0 else 0.0
+    T = 2 * ramp + cruise
+
+    def along(t: float) -> float:
+        if t <= ramp:
+            return 0.5 * accel * t**2
+        if t <= ramp + cruise:
+            return 0.5 * accel * ramp**2 + top * (t - ramp)
+        r = min(T - t, ramp) if t < T else 0.0
+        return L - 0.5 * accel * r**2
+
+    M = int(np.ceil((T + settle) / h))
+    d = np.array([along(k * h) for k in range(M + 1)])
+    return np.column_stack([np.interp(d, s, xy[:, 0]), np.interp(d, s, xy[:, 1])])
+
+
+def _default_speed(ctx: GuideContext) -> float:
+    """Half the slowest base speed bound (the x and y joints of the bases)."""
+    system, limits = ctx.system, ctx.situation.limits
+    names = [f"{a.name}.{j}" for a in system.agents for j in a.chain.joint_names]
+    rows = [k for k, n in enumerate(names) if n.endswith((".base_x", ".base_y"))]
+    bounds = limits.qdot_max[rows] if rows else limits.qdot_max
+    finite = bounds[np.isfinite(bounds)]
+    return 0.5 * float(finite.min()) if finite.size else 0.5
+
+
+def optimise_reference(
+    ctx: GuideContext, path: GuidePath, x_start: np.ndarray, centers: np.ndarray | None = None
+) -> Reference:
+    """The reference along a path: the path timed, placed (the kinematic reference), then the
+    long-horizon OCP (the same model and constraints, intervals of ``interval`` s) solved by
+    ipopt from it. When ipopt does not converge with every slack zero, the kinematic
+    reference is kept and ``info['optimised']`` says so."""
+    from coopmpc.solvers import make_backend
+
+    settings, system = ctx.settings, ctx.system
+    m = system.m
+    h = settings.interval
+    speed = settings.speed or _default_speed(ctx)
+    xy = _timed(path.xy, speed, speed / 2.0, h, settle=4 * h)
+    placement = Placement(ctx, path.xy[0])
+    X = []
+    q = x_start[2 * m :]
+    for p in xy:
+        x, _ = placement.state(p, q)
+        q = x[2 * m :]
+        X.append(x)
+    X = np.array(X)
+    X[:, m : 2 * m] = np.gradient(X[:, :m], h, axis=0)  # the object's velocity along the timed path
+    X[0], X[-1] = x_start, ctx.x_goal
+    M = len(X) - 1
+    situation = ctx.situation
+    if centers is not None:
+        situation = replace(situation, obstacle_center=np.asarray(centers, float))
+    config = replace(
+        ctx.config,
+        h=h,
+        intervals=M,
+        rk_substeps=max(ctx.config.rk_substeps, int(np.ceil(h / 0.125))),
+        barrier=False,
+        terminal_alpha=None,
+        soft=True,
+        parametric=True,
+    )
+    t0 = time.perf_counter()
+    ocp = OptimalControlProblem(system, config, situation, ctx.obstacle_names, ctx.state_set)
+    U = np.array([system.holding_wrench(x, situation.theta) for x in X[:-1]])
+    U = np.clip(U, ocp.u_lower, ocp.u_upper)
+    ocp.set_reference(X, U)
+    backend = make_backend("ipopt", ocp, {"compile": False, "ipopt.max_iter": 500})
+    build = time.perf_counter() - t0
+    sol = backend.solve(x_start, ocp.layout.pack(X, U), None)
+    info = {
+        "plan_time": path.plan_time,
+        "planner": path.planner,
+        "checks": path.checks,
+        "path_length": path.length,
+        "path": path.xy.tolist(),
+        "optimise_time": build + sol.solve_time,
+        "optimiser_status": sol.status,
+        "optimised": bool(sol.success),
+        "max_slack": float(sol.max_slack),
+    }
+    if sol.success:
+        X, U = ocp.layout.unpack(sol.w)
+    return Reference(h, X, U, ctx.x_goal, ocp.u_hold.copy(), placement.ix, placement.iy, info)
+
+
+def plan_reference(ctx: GuideContext, x_start: np.ndarray, centers: np.ndarray | None = None) -> Reference:
+    """Path and reference from a state (raises :class:`NoPathError`)."""
+    return optimise_reference(ctx, plan_path(ctx, x_start, centers), x_start, centers)
+
+
+# ---------------------------------------------------------------------------- tracking it
+def _replan_child(conn, ctx: GuideContext, x: np.ndarray, centers: np.ndarray) -> None:
+    """In a forked process: plan and send the reference (or the error) back, then leave at once."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        conn.send(("ok", plan_reference(ctx, x, centers)))
+    except Exception as e:  # noqa: BLE001 - any failure goes back as a message
+        conn.send(("failed", f"{type(e).__name__}: {e}"))
+    conn.close()
+    os._exit(0)
+
+
+class Guide:
+    """Tracks a reference at every sample and replans when progress stalls (see the module doc).
+
+    ``update(x)`` before each solve: takes a finished replan, moves the reference's clock
+    ``tau`` (at most one sample per sample, slower when the team lags by more than 0.2 m,
+    stopped at 0.4 m), asks for a new guide when needed and sets the OCP's reference window.
+    ``events`` lists the replans (sample time asked, why, when taken, planning figures).
+    """
+
+    LAG = 0.2  # m of lag at which the reference's clock starts waiting for the team
+
+    def __init__(self, ctx: GuideContext, ocp: OptimalControlProblem, reference: Reference) -> None:
+        self.ctx, self.ocp, self.reference = ctx, ocp, reference
+        self.settings = ctx.settings
+        self.h = ocp.h
+        self.k = 0  # samples so far
+        self.tau = 0.0
+        self.progress: list[float] = []  # per sample: the reference time nearest the team
+        self.since = 0  # the sample the reference in force was taken at
+        self.events: list[dict[str, Any]] = []
+        self.references: list[Reference] = [reference]
+        self._job: tuple[Any, Any, int, str] | None = None
+
+    def update(self, x: np.ndarray) -> float:
+        """Set the OCP's reference for the measured state x; returns the reference time tau."""
+        ref, h = self.reference, self.h
+        self._collect(x)
+        ref = self.reference
+        xy = np.array([x[ref.ix], x[ref.iy]])
+        lag = float(np.linalg.norm(ref.position(self.tau) - xy))
+        self.tau += h * float(np.clip(2.0 - lag / self.LAG, 0.0, 1.0))
+        near = ref.nearest_time(xy, max(0.0, self.tau - 5.0), self.tau + h, h / 2)
+        self.progress.append(near)
+        reason = self._why_replan(lag, near)
+        if reason is not None:
+            self._start(x, reason)
+        self.ocp.set_reference(*ref.window(self.tau, self.ocp.N, h))
+        self.k += 1
+        return self.tau
+
+    def _why_replan(self, lag: float, near: float) -> str | None:
+        s = self.settings
+        if s.replan_after <= 0 or self._job is not None or self.tau >= self.reference.duration:
+            return None
+        window = int(round(s.replan_after / self.h))
+        if self.k - self.since < window:
+            return None
+        if lag > s.deviation:
+            return f"left the reference by {lag:.2f} m"
+        moved = near - self.progress[-1 - window]
+        if moved < 0.25 * s.replan_after:
+            return f"stalled: {moved:.1f} s of the reference gained in the last {s.replan_after:g} s"
+        return None
+
+    def _start(self, x: np.ndarray, reason: str) -> None:
+        ctx = multiprocessing.get_context("fork")
+        parent, child = ctx.Pipe(duplex=False)
+        centers = self.ocp.situation.obstacle_center.copy()
+        process = ctx.Process(target=_replan_child, args=(child, self.ctx, x.copy(), centers), daemon=True)
+        process.start()
+        child.close()
+        self._job = (process, parent, self.k, reason)
+        self.events.append({"t_asked": self.k * self.h, "reason": reason})
+
+    def _collect(self, x: np.ndarray) -> None:
+        """Take a finished replan: its reference from the team's position now."""
+        if self._job is None or not self._job[1].poll():
+            return
+        process, conn, k0, _ = self._job
+        try:
+            status, value = conn.recv()
+        except EOFError:
+            status, value = "failed", "the planning process ended without an answer"
+        conn.close()
+        process.join(timeout=1.0)
+        self._job = None
+        event = self.events[-1]
+        event["t_ready"] = self.k * self.h
+        if status != "ok":
+            event["taken"], event["error"] = False, value
+            self.since = self.k  # try again after another replan_after
+            return
+        elapsed = (self.k - k0) * self.h
+        xy = np.array([x[value.ix], x[value.iy]])
+        self.reference, self.since = value, self.k
+        self.references.append(value)
+        self.tau = value.nearest_time(xy, 0.0, elapsed + self.h, self.h / 2)
+        event.update(taken=True, **{k: v for k, v in value.info.items() if k != "path"})
+
+    def summary(self) -> dict[str, Any]:
+        """For the result's meta: the settings, every reference taken and every replan asked."""
+        m = self.ctx.system.m
+        taken = [0.0] + [e["t_ready"] for e in self.events if e.get("taken")]
+        return {
+            "settings": asdict(self.settings),
+            "references": [
+                {"t_taken": t, "h": r.h, "object_pose": r.X[:, :m].tolist(), **r.info}
+                for t, r in zip(taken, self.references, strict=True)
+            ],
+            "replans": list(self.events),
+        }
+
+    def close(self) -> None:
+        """Stop a replan in flight (at the end of a run, or when it is interrupted)."""
+        if self._job is not None:
+            process = self._job[0]
+            process.terminate()
+            process.join(timeout=1.0)
+            self._job[1].close()
+            self._job = None
