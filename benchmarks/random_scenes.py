@@ -2,7 +2,7 @@
 whether every run, arriving or not, stays inside every constraint.
 
 Run with ``python benchmarks/random_scenes.py [--team paper-1 paper-2] [--scenes 100]
-[--solver rti] [--seed 0] [--out DIR]``. Per team, ``--scenes`` scenes are drawn from
+[--solver rti] [--seed 0] [--guide] [--out DIR]``. Per team, ``--scenes`` scenes are drawn from
 one seeded generator, as a user would set up a study: the goal 6-12 m from the start in
 a random direction of the plane (the object's orientation kept, the joints at the goal
 by inverse kinematics), and spheres whose centres lie within a band around the straight
@@ -16,6 +16,12 @@ Prints one row per scene and a summary per team: the share that reached the goal
 0.01 rad), the share with no violation and no collision at any recorded point, and the
 failures counted by kind (stopped short without violating anything, braked and stopped
 short (fallbacks), violated, stalled plant, other), each with the metrics' own reason.
+
+``--guide`` runs every scene with the global guide (``controller.guide`` at its defaults,
+docs/guide.md): a scene where the planner finds no way is not run (outcome "no path", its
+reason the planner's), and the summary adds the planner's success rate, the share of the
+planned scenes that reached the goal, and the planning and optimisation times (median, p95).
+The scenes are the same with and without the guide (one generator, one seed).
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ import numpy as np
 import coopmpc
 from coopmpc.analysis import compute_metrics
 from coopmpc.files import write_text_atomic
+from coopmpc.guide import NoPathError
 from coopmpc.scenario import ScenarioError
 
 TEAMS = {
@@ -107,6 +114,7 @@ def main() -> int:
         "--only", type=int, nargs="+", help="run only these scenes (the others drawn, not run): a re-run"
     )
     parser.add_argument("--duration", type=float, help="simulated time per scene (default: the team's)")
+    parser.add_argument("--guide", action="store_true", help="run every scene with the global guide")
     parser.add_argument("--out", type=Path, help="keep every run's result and the rows (rows.json) here")
     args = parser.parse_args()
     if args.out:
@@ -121,18 +129,33 @@ def main() -> int:
                 continue
             out = args.out / sc.name if args.out else None
             wall = time.perf_counter()
-            result = coopmpc.simulate(sc, solver=args.solver, duration=args.duration, out_dir=out)
+            if args.guide:
+                sc = sc.with_changes({"controller.guide": {}})
+            goal = np.asarray(sc.object_pose_des[:2]) - np.asarray(sc.object_pose0[:2])
+            base = {
+                "team": team,
+                "scene": k,
+                "spheres": len(sc.obstacles),
+                "distance": float(np.linalg.norm(goal)),
+            }
+            try:
+                result = coopmpc.simulate(sc, solver=args.solver, duration=args.duration, out_dir=out)
+            except NoPathError as e:
+                rows.append(
+                    {**base, "outcome": "no path", "wall s": time.perf_counter() - wall, "why": str(e)}
+                )
+                print(f"{team} {k:3d}  spheres {base['spheres']}  no path: {e}", flush=True)
+                if args.out:
+                    write_text_atomic(args.out / "rows.json", json.dumps(rows, indent=1))
+                continue
             if result.meta.get("signal"):  # Ctrl-C or SIGTERM: simulate kept the run; stop the study
                 print(f"stopped by {result.meta['signal']} in scene {k}", file=sys.stderr)
                 stopped = True
                 break
             m = compute_metrics(result)
-            goal = np.asarray(sc.object_pose_des[:2]) - np.asarray(sc.object_pose0[:2])
+            guide = result.meta.get("guide")
             row = {
-                "team": team,
-                "scene": k,
-                "spheres": len(sc.obstacles),
-                "distance": float(np.linalg.norm(goal)),
+                **base,
                 "outcome": classify(m),
                 "final err m": m.final_position_error,
                 "min clear m": min(m.min_clearance.values()) if m.min_clearance else float("nan"),
@@ -143,6 +166,18 @@ def main() -> int:
                 "wall s": time.perf_counter() - wall,
                 "why": m.first_failure or "; ".join(m.notes),
             }
+            if guide:
+                first = guide["references"][0]
+                row.update(
+                    {
+                        "plan s": first["plan_time"],
+                        "optimise s": first["optimise_time"],
+                        "optimised": first["optimised"],
+                        "path m": first["path_length"],
+                        "replans": len(guide["replans"]),
+                        "replans taken": sum(bool(e.get("taken")) for e in guide["replans"]),
+                    }
+                )
             rows.append(row)
             counts = (
                 f"viol {row['violations']:3d}  fallbacks {row['fallbacks']:3d}  softened {row['softened']:3d}"
@@ -162,11 +197,27 @@ def main() -> int:
         kinds: dict[str, int] = {}
         for r in mine:
             kinds[r["outcome"]] = kinds.get(r["outcome"], 0) + 1
-        safe = sum(r["violations"] == 0 and r["min clear m"] >= 0 for r in mine)
+        ran = [r for r in mine if r["outcome"] != "no path"]
+        safe = sum(r["violations"] == 0 and r["min clear m"] >= 0 for r in ran)
         print(
-            f"{team} ({args.solver}): reached {kinds.get('reached', 0)}/{n}, no violation and no collision "
-            f"{safe}/{n}; " + ", ".join(f"{k} {v}" for k, v in sorted(kinds.items()))
+            f"{team} ({args.solver}{', guide' if args.guide else ''}): "
+            f"reached {kinds.get('reached', 0)}/{n}, "
+            f"no violation and no collision {safe}/{len(ran)} run; "
+            + ", ".join(f"{k} {v}" for k, v in sorted(kinds.items()))
         )
+        if args.guide and n:
+            planned = [r for r in ran if "plan s" in r]
+            reached = sum(r["outcome"] == "reached" for r in planned)
+            print(
+                f"  planner found a path in {len(planned)}/{n}; of those reached {reached}/{len(planned)}; "
+                f"reference optimised in {sum(r['optimised'] for r in planned)}/{len(planned)}; "
+                f"replans asked {sum(r['replans'] for r in planned)}, "
+                f"taken {sum(r['replans taken'] for r in planned)}"
+            )
+            for key in ("plan s", "optimise s"):
+                v = np.array([r[key] for r in planned])
+                if v.size:
+                    print(f"  {key[:-2]} time: median {np.median(v):.2f} s, p95 {np.percentile(v, 95):.2f} s")
         braked = sum(r["outcome"] == "reached" and r["fallbacks"] > 0 for r in mine)
         print(f"  reached after braking at some samples: {braked}")
         for spheres in sorted({r["spheres"] for r in mine}):
