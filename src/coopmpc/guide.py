@@ -318,7 +318,7 @@ def _blocking(
     if opened:
         return head + (
             f"{' and '.join(opened)} block{'s' if len(opened) == 1 else ''} it (without "
-            f"{'it' if len(opened) == 1 else 'either'} a way exists). Move or shrink "
+            f"{'it' if len(opened) == 1 else 'any one of them'} a way exists). Move or shrink "
             f"{'it' if len(opened) == 1 else 'one of them'}, or the goal; the run was not started"
         )
     top = ", ".join(f"{name} ({n} placements)" for name, n in counted[:3]) or "nothing (the search space)"
