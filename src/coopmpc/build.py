@@ -302,7 +302,7 @@ def build(scenario: Scenario) -> Problem:
         plant=plant_model(scenario, system),
         error_margin=(ctrl.error_margin.factor, ctrl.error_margin.window, ctrl.error_margin.initial),
         estimator=_estimator_settings(scenario),
-        guide=None if ctrl.guide is None else GuideSettings(**ctrl.guide.model_dump()),
+        guide=_guide_settings(scenario),
     )
     check_physics(problem)
     interrupts.check()  # a signal CasADi swallowed in its symbolic work stops the build here
@@ -356,6 +356,21 @@ def _check_engine(scenario: Scenario, system: System) -> None:
             "need a joint-level controller coopmpc does not have (the arms sag): use plant.engine: coopmpc "
             "for this team"
         )
+
+
+def _guide_settings(scenario: Scenario) -> GuideSettings | None:
+    """The guide's settings; it plans with OMPL, an extra."""
+    spec = scenario.controller.guide
+    if spec is None:
+        return None
+    try:
+        import ompl  # noqa: F401
+    except ImportError:
+        raise ScenarioError(
+            "controller.guide plans with OMPL, which is not installed: pip install 'coopmpc[guide]' (or set "
+            "controller.guide: null)"
+        ) from None
+    return GuideSettings(**spec.model_dump())
 
 
 def plant_model(scenario: Scenario, system: System) -> PlantModel:

@@ -61,6 +61,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         scenario = scenario.with_changes({f"plant.{k}": v for k, v in plant.items()})
     if args.estimate and scenario.controller.estimator is None:
         scenario = scenario.with_changes({"controller.estimator": {}})
+    if args.guide and scenario.controller.guide is None:
+        scenario = scenario.with_changes({"controller.guide": {}})
     solver = args.solver or scenario.controller.solver
     own = scenario.controller.solver_options if solver == scenario.controller.solver else {}
     validate_options(solver, {**own, **options})
@@ -188,6 +190,12 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="estimate the object's load online (controller.estimator with its defaults, unless the "
         "scenario sets one): offset-free when the plant's object is not the model's",
+    )
+    p.add_argument(
+        "--guide",
+        action="store_true",
+        help="plan a way round the obstacles before the run and track it (controller.guide with its "
+        "defaults, unless the scenario sets one; docs/guide.md)",
     )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -267,10 +267,31 @@ def plot_estimates(result: Result, path: str | Path, title_run: str = "") -> Pat
     return _save(fig, Path(path))
 
 
+def _draw_guide(ax, guide: dict | None, S: np.ndarray, dims: tuple[int, int], view: str) -> None:
+    """A guided run's planned paths (top view) and references (object positions every interval)."""
+    if not guide:
+        return
+    for j, ref in enumerate(guide["references"]):
+        when = "" if j == 0 else f" (replan at {ref['t_taken']:.1f} s)"
+        if view == "top":
+            xy = np.asarray(ref["path"])
+            ax.plot(xy[:, 0], xy[:, 1], color="tab:purple", ls=":", lw=1.5, label=f"planned path{when}")
+        p = (np.asarray(ref["object_pose"]) @ S)[:, :3]
+        ax.plot(
+            p[:, dims[0]],
+            p[:, dims[1]],
+            ".",
+            color="tab:purple",
+            ms=4,
+            label=f"reference, every {ref['h']:g} s{when}",
+        )
+
+
 def plot_paths(result: Result, path: str | Path, snapshots: int = 7, view: str = "top") -> Path:
     """Top-down (x-y) or side (x-z) view: object and body paths, obstacles, bodies at a few instants.
 
     Obstacles are drawn where they were at the start; one that moves also where it ended, and its path.
+    A guided run adds the planned path and the reference (:func:`_draw_guide`).
     """
     meta = result.meta
     agents = [n for n, kind in zip(meta["body_names"], meta["body_kinds"], strict=True) if kind == "agent"]
@@ -329,6 +350,7 @@ def plot_paths(result: Result, path: str | Path, snapshots: int = 7, view: str =
         ax.plot(c[:, dims[0]], c[:, dims[1]], color=colors[i % len(colors)], label=f"{agent} (body dashed)")
     m = len(meta["task"])
     S = selection_matrix(tuple(meta["task"]))
+    _draw_guide(ax, meta.get("guide"), S, dims, view)
     goal = (goal_at_points(result)[-1, :m] @ S)[:3] if len(result.t) else np.zeros(3)
     ax.plot(goal[dims[0]], goal[dims[1]], "g*", ms=14, label="goal")
     ax.plot(p_O[0, dims[0]], p_O[0, dims[1]], "ko", label="start")
