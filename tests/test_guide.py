@@ -224,3 +224,19 @@ def test_the_guide_needs_a_parametric_ocp_and_the_plane():
         coopmpc.build(base.with_changes({"controller.guide": {}, "controller.parametric": False}))
     with pytest.raises(ScenarioError, match="planner"):
         coopmpc.build(base.with_changes({"controller.guide": {"planner": "astar"}}))
+
+
+def test_the_cli_refuses_a_walled_in_goal_before_the_run(tmp_path, capsys):
+    import yaml
+
+    from coopmpc.cli import main
+
+    data = _walled(plug=True).model_dump(mode="json")
+    data["controller"]["guide"] = None  # the flag turns it on
+    scene = tmp_path / "walled.yaml"
+    scene.write_text(yaml.safe_dump(data))
+    out = tmp_path / "run"
+    assert main(["run", str(scene), "--guide", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "no collision-free way" in err and "plug" in err and "not started" in err
+    assert not (out / "result.npz").exists()
