@@ -189,10 +189,10 @@ def test_a_replan_in_the_background_is_taken(paper1, reference):
     guide = Guide(ctx, ocp, reference)
     x = paper1.x0.copy()
     guide._start(x, "asked by the test")
-    process = guide._job[0]
-    process.join(timeout=300)
+    job = guide._job[0]
+    job.process.join(timeout=300)
     deadline = time.time() + 30
-    while not guide._job[1].poll() and time.time() < deadline:
+    while not job.ready() and time.time() < deadline:
         time.sleep(0.1)
     guide.update(x)
     assert guide._job is None
@@ -240,3 +240,12 @@ def test_the_cli_refuses_a_walled_in_goal_before_the_run(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no collision-free way" in err and "plug" in err and "not started" in err
     assert not (out / "result.npz").exists()
+
+
+def test_a_query_planned_in_its_own_process_gives_the_same_path_each_time(paper1):
+    from coopmpc.guide import planned
+
+    ctx = GuideContext.of(paper1, GuideSettings(interval=1.0))
+    first, second = planned(ctx, paper1.x0), planned(ctx, paper1.x0)
+    assert np.array_equal(np.asarray(first.info["path"]), np.asarray(second.info["path"]))
+    assert np.array_equal(first.X, second.X)

@@ -152,6 +152,10 @@ class Placement:
             for axis, rows in self.shift.items():
                 i = self.ix if axis == "x" else self.iy
                 q_seed[rows] = self.q_start[rows] + pose[i] - self.pose_start[i]
+        x = self.system.state(pose, np.zeros(self.system.m), q_seed)
+        residual = float(np.linalg.norm(np.array(self.system.grasp_residual(x))))
+        if residual <= 1e-10:  # the moved formation holds the object already (one evaluation)
+            return x, residual
         q, residual = self.system.inverse_kinematics(pose, q_seed)
         return self.system.state(pose, np.zeros(self.system.m), q), residual
 
@@ -480,16 +484,64 @@ def plan_reference(ctx: GuideContext, x_start: np.ndarray, centers: np.ndarray |
 
 
 # ---------------------------------------------------------------------------- tracking it
-def _replan_child(conn, ctx: GuideContext, x: np.ndarray, centers: np.ndarray) -> None:
-    """In a forked process: plan and send the reference (or the error) back, then leave at once."""
+def _planning_child(conn, ctx: GuideContext, x: np.ndarray, centers: np.ndarray | None) -> None:
+    """In a forked process: plan and send the reference (or why not) back, then leave at once."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         conn.send(("ok", plan_reference(ctx, x, centers)))
+    except NoPathError as e:
+        conn.send(("no path", str(e)))
     except Exception as e:  # noqa: BLE001 - any failure goes back as a message
         conn.send(("failed", f"{type(e).__name__}: {e}"))
     conn.close()
     os._exit(0)
+
+
+class PlanningJob:
+    """:func:`plan_reference` in a forked process. The loop goes on while it runs, and every
+    query starts from OMPL's state as it was before any planning in this process, seeded by
+    ``settings.seed``: a path depends on its query alone, not on the queries before it."""
+
+    def __init__(self, ctx: GuideContext, x: np.ndarray, centers: np.ndarray | None = None) -> None:
+        fork = multiprocessing.get_context("fork")
+        self.conn, child = fork.Pipe(duplex=False)
+        self.process = fork.Process(target=_planning_child, args=(child, ctx, x.copy(), centers), daemon=True)
+        self.process.start()
+        child.close()
+
+    def ready(self) -> bool:
+        """Whether the answer has arrived (or the process has ended)."""
+        return self.conn.poll()
+
+    def result(self) -> Reference:
+        """The reference (waits for it); :class:`NoPathError` when no way was found."""
+        try:
+            status, value = self.conn.recv()
+        except EOFError:
+            status, value = "failed", "the planning process ended without an answer"
+        self.cancel()
+        if status == "no path":
+            raise NoPathError(value)
+        if status != "ok":
+            raise RuntimeError(f"planning failed: {value}")
+        return value
+
+    def cancel(self) -> None:
+        """End the process (done, or no longer wanted)."""
+        if self.process.is_alive():
+            self.process.terminate()
+        self.process.join(timeout=1.0)
+        self.conn.close()
+
+
+def planned(ctx: GuideContext, x: np.ndarray) -> Reference:
+    """The reference from the state x, planned in a :class:`PlanningJob` (raises :class:`NoPathError`)."""
+    job = PlanningJob(ctx, x)
+    try:
+        return job.result()
+    finally:  # interrupted while waiting: the process goes too
+        job.cancel()
 
 
 class Guide:
@@ -513,7 +565,7 @@ class Guide:
         self.since = 0  # the sample the reference in force was taken at
         self.events: list[dict[str, Any]] = []
         self.references: list[Reference] = [reference]
-        self._job: tuple[Any, Any, int, str] | None = None
+        self._job: tuple[PlanningJob, int, str] | None = None
 
     def update(self, x: np.ndarray) -> float:
         """Set the OCP's reference for the measured state x; returns the reference time tau."""
@@ -547,31 +599,22 @@ class Guide:
         return None
 
     def _start(self, x: np.ndarray, reason: str) -> None:
-        ctx = multiprocessing.get_context("fork")
-        parent, child = ctx.Pipe(duplex=False)
         centers = self.ocp.situation.obstacle_center.copy()
-        process = ctx.Process(target=_replan_child, args=(child, self.ctx, x.copy(), centers), daemon=True)
-        process.start()
-        child.close()
-        self._job = (process, parent, self.k, reason)
+        self._job = (PlanningJob(self.ctx, x, centers), self.k, reason)
         self.events.append({"t_asked": self.k * self.h, "reason": reason})
 
     def _collect(self, x: np.ndarray) -> None:
         """Take a finished replan: its reference from the team's position now."""
-        if self._job is None or not self._job[1].poll():
+        if self._job is None or not self._job[0].ready():
             return
-        process, conn, k0, _ = self._job
-        try:
-            status, value = conn.recv()
-        except EOFError:
-            status, value = "failed", "the planning process ended without an answer"
-        conn.close()
-        process.join(timeout=1.0)
+        job, k0, _ = self._job
         self._job = None
         event = self.events[-1]
         event["t_ready"] = self.k * self.h
-        if status != "ok":
-            event["taken"], event["error"] = False, value
+        try:
+            value = job.result()
+        except (NoPathError, RuntimeError) as e:
+            event["taken"], event["error"] = False, str(e)
             self.since = self.k  # try again after another replan_after
             return
         elapsed = (self.k - k0) * self.h
@@ -597,8 +640,5 @@ class Guide:
     def close(self) -> None:
         """Stop a replan in flight (at the end of a run, or when it is interrupted)."""
         if self._job is not None:
-            process = self._job[0]
-            process.terminate()
-            process.join(timeout=1.0)
-            self._job[1].close()
+            self._job[0].cancel()
             self._job = None

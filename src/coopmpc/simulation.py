@@ -29,7 +29,7 @@ from coopmpc import __version__, interrupts
 from coopmpc.constraints import collision_pairs, obstacle_env, pair_name
 from coopmpc.controller import Controller, StepInfo
 from coopmpc.estimation import LoadEstimator
-from coopmpc.guide import Guide, GuideContext, plan_reference
+from coopmpc.guide import Guide, GuideContext, planned
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.result import Result
 from coopmpc.solvers import make_backend
@@ -437,7 +437,7 @@ def _run(
     guide = None
     if problem.guide is not None:  # no way found: NoPathError, before the run
         context = GuideContext.of(problem, problem.guide)
-        guide = Guide(context, ocp, plan_reference(context, problem.x0))
+        guide = Guide(context, ocp, planned(context, problem.x0))
     controller = Controller(ocp, backend, problem.error_margin, estimator, guide)
     interrupts.check()  # a signal CasADi swallowed while building (an nlpsol's set-up) stops here
     truth = problem.plant
