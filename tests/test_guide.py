@@ -249,3 +249,20 @@ def test_a_query_planned_in_its_own_process_gives_the_same_path_each_time(paper1
     first, second = planned(ctx, paper1.x0), planned(ctx, paper1.x0)
     assert np.array_equal(np.asarray(first.info["path"]), np.asarray(second.info["path"]))
     assert np.array_equal(first.X, second.X)
+
+
+def test_an_obstacle_moved_onto_the_reference_asks_for_a_new_guide(paper1, reference):
+    ocp = paper1.ocp()
+    guide = Guide(GuideContext.of(paper1, GuideSettings()), ocp, reference)
+    x = paper1.x0.copy()
+    guide.update(x)
+    assert guide._job is None  # nothing moved
+    ahead = reference.state(2.0)
+    ocp.set_obstacles(centers=np.array([[ahead[0], ahead[1], 1.0]]))  # the sphere onto the way
+    guide.k = Guide.CHECK_EVERY
+    try:
+        guide.update(x)
+        assert guide._job is not None
+        assert guide.events[-1]["reason"].startswith("sphere moved onto the reference")
+    finally:
+        guide.close()

@@ -554,6 +554,8 @@ class Guide:
     """
 
     LAG = 0.2  # m of lag at which the reference's clock starts waiting for the team
+    AHEAD = 5.0  # s of the reference checked against the obstacles where they are (or go)
+    CHECK_EVERY = 5  # samples between those checks
 
     def __init__(self, ctx: GuideContext, ocp: OptimalControlProblem, reference: Reference) -> None:
         self.ctx, self.ocp, self.reference = ctx, ocp, reference
@@ -566,10 +568,11 @@ class Guide:
         self.events: list[dict[str, Any]] = []
         self.references: list[Reference] = [reference]
         self._job: tuple[PlanningJob, int, str] | None = None
+        self._planned_centers = ocp.situation.obstacle_center.copy()
 
     def update(self, x: np.ndarray) -> float:
         """Set the OCP's reference for the measured state x; returns the reference time tau."""
-        ref, h = self.reference, self.h
+        h = self.h
         self._collect(x)
         ref = self.reference
         xy = np.array([x[ref.ix], x[ref.iy]])
@@ -588,6 +591,9 @@ class Guide:
         s = self.settings
         if s.replan_after <= 0 or self._job is not None or self.tau >= self.reference.duration:
             return None
+        blocked = self._blocked_ahead()
+        if blocked is not None:
+            return blocked
         window = int(round(s.replan_after / self.h))
         if self.k - self.since < window:
             return None
@@ -598,8 +604,33 @@ class Guide:
             return f"stalled: {moved:.1f} s of the reference gained in the last {s.replan_after:g} s"
         return None
 
+    def _blocked_ahead(self) -> str | None:
+        """Whether an obstacle that moved (or moves) meets the reference in the next AHEAD s:
+        the reference's states against the obstacles where they will be then, unshrunk bounds."""
+        s = self.ocp.situation
+        moving = np.any(s.obstacle_velocity != 0) or not np.array_equal(
+            s.obstacle_center, self._planned_centers
+        )
+        if not moving or self.k % self.CHECK_EVERY:
+            return None
+        cs = self.ocp.current_state_set
+        collision = [
+            i for i, kind in enumerate(cs.kinds) if kind in COLLISION_KINDS and kind != "agent-agent"
+        ]
+        pairs = collision_pairs(self.ctx.system.n_agents, len(self.ctx.obstacle_names))
+        ref = self.reference
+        for dt in np.arange(0.0, self.AHEAD + 1e-9, ref.h):
+            env = obstacle_env(s.obstacle_center + dt * s.obstacle_velocity, s.obstacle_shape)
+            g = cs(ref.state(self.tau + dt), env)
+            hit = [i for i in collision if g[i] < cs.lower[i]]
+            if hit:
+                name = self.ctx.obstacle_names[pairs[hit[0]][3]]
+                return f"{name} moved onto the reference {dt:.1f} s ahead"
+        return None
+
     def _start(self, x: np.ndarray, reason: str) -> None:
         centers = self.ocp.situation.obstacle_center.copy()
+        self._planned_centers = centers
         self._job = (PlanningJob(self.ctx, x, centers), self.k, reason)
         self.events.append({"t_asked": self.k * self.h, "reason": reason})
 
