@@ -22,6 +22,9 @@ docs/guide.md): a scene where the planner finds no way is not run (outcome "no p
 reason the planner's), and the summary adds the planner's success rate, the share of the
 planned scenes that reached the goal, and the planning and optimisation times (median, p95).
 The scenes are the same with and without the guide (one generator, one seed).
+``--against ROWS.json [...]`` compares with other studies of the same scenes (rows.json
+files, a later file's row of a scene replacing an earlier's, as re-runs do): only the
+summary, nothing is run (``--against`` alone) or after the run.
 """
 
 from __future__ import annotations
@@ -116,12 +119,18 @@ def main() -> int:
     parser.add_argument("--duration", type=float, help="simulated time per scene (default: the team's)")
     parser.add_argument("--guide", action="store_true", help="run every scene with the global guide")
     parser.add_argument("--out", type=Path, help="keep every run's result and the rows (rows.json) here")
+    parser.add_argument(
+        "--rows", type=Path, nargs="+", help="summarise these rows.json files instead of running"
+    )
+    parser.add_argument(
+        "--against", type=Path, nargs="+", help="rows.json of a study of the same scenes to compare with"
+    )
     args = parser.parse_args()
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-    rows: list[dict] = []
-    stopped = False
-    for team in args.team:
+    rows: list[dict] = _merged(args.rows) if args.rows else []
+    stopped = bool(args.rows)
+    for team in args.team if not args.rows else []:
         rng = np.random.default_rng([args.seed, list(TEAMS).index(team)])
         for k in range(args.scenes if not stopped else 0):
             sc = draw_scene(team, rng, k)
@@ -191,7 +200,40 @@ def main() -> int:
             if args.out:  # after every scene: a study cut short keeps its rows
                 write_text_atomic(args.out / "rows.json", json.dumps(rows, indent=1))
     print()
-    for team in args.team:
+    summary(rows, args.team, args.solver, args.guide or any("plan s" in r for r in rows))
+    if args.against:
+        other = _merged(args.against)
+        for team in args.team:
+            done = {r["scene"] for r in rows if r["team"] == team}
+            both = [r for r in other if r["team"] == team and r["scene"] in done]
+            mine = [r for r in rows if r["team"] == team and r["scene"] in {o["scene"] for o in both}]
+            print(f"\n{team}, the same {len(both)} scenes side by side:")
+            for label, group in (("this study", mine), ("against", both)):
+                ran = [r for r in group if r["outcome"] != "no path"]
+                reached = sum(r["outcome"] == "reached" for r in group)
+                print(f"  {label:<11} reached {reached}/{len(group)} ({len(ran)} run)")
+            planned = {r["scene"] for r in mine if r["outcome"] != "no path"}
+            sub = [r for r in both if r["scene"] in planned]
+            print(
+                f"  on the {len(planned)} scenes the planner found a way: this study reached "
+                f"{sum(r['outcome'] == 'reached' for r in mine if r['scene'] in planned)}, against "
+                f"{sum(r['outcome'] == 'reached' for r in sub)}"
+            )
+    return 0
+
+
+def _merged(files: list[Path]) -> list[dict]:
+    """The rows of several rows.json files, a later file's row of a (team, scene) replacing an earlier's."""
+    rows: dict[tuple[str, int], dict] = {}
+    for f in files:
+        for r in json.loads(f.read_text()):
+            rows[(r["team"], r["scene"])] = r
+    return sorted(rows.values(), key=lambda r: (r["team"], r["scene"]))
+
+
+def summary(rows: list[dict], teams: list[str], solver: str, guided: bool) -> None:
+    """Per team: outcomes by kind, safety, and with the guide the planner's figures."""
+    for team in teams:
         mine = [r for r in rows if r["team"] == team]
         n = len(mine)
         kinds: dict[str, int] = {}
@@ -200,12 +242,12 @@ def main() -> int:
         ran = [r for r in mine if r["outcome"] != "no path"]
         safe = sum(r["violations"] == 0 and r["min clear m"] >= 0 for r in ran)
         print(
-            f"{team} ({args.solver}{', guide' if args.guide else ''}): "
+            f"{team} ({solver}{', guide' if guided else ''}): "
             f"reached {kinds.get('reached', 0)}/{n}, "
             f"no violation and no collision {safe}/{len(ran)} run; "
             + ", ".join(f"{k} {v}" for k, v in sorted(kinds.items()))
         )
-        if args.guide and n:
+        if guided and n:
             planned = [r for r in ran if "plan s" in r]
             reached = sum(r["outcome"] == "reached" for r in planned)
             print(
@@ -224,7 +266,6 @@ def main() -> int:
             sub = [r for r in mine if r["spheres"] == spheres]
             reached = sum(r["outcome"] == "reached" for r in sub)
             print(f"  {spheres} spheres: reached {reached}/{len(sub)}")
-    return 0
 
 
 if __name__ == "__main__":

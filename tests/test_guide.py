@@ -5,6 +5,7 @@ blocks it, a replan in the background is taken, and the guided closed loop stays
 
 from __future__ import annotations
 
+import re
 import time
 
 import numpy as np
@@ -131,33 +132,44 @@ def test_the_reference_window_ends_in_regulation(reference, paper1):
 
 
 def _walled(plug: bool) -> coopmpc.Scenario:
-    """paper-1 with a row of spheres across the whole planning box between start and goal, its
-    one gap wide enough for the team, and (plug) a sphere in the gap."""
+    """paper-1 with its goal inside a ring of spheres whose one gap, on the start's side, is wide
+    enough for the team, and (plug) a sphere in the gap."""
+    goal = np.array([10.0, 10.0])
+    angles = np.linspace(0.0, 2 * np.pi, 17, endpoint=False)
+    gap = -np.pi / 2 - 2 * np.pi / 17  # the start lies below the goal
     obstacles = [
-        {"name": f"wall{i}", "center": [c, 5.0 - c, 1.0], "semi_axes": [1.0, 1.0, 1.0]}
-        for i, c in enumerate(np.arange(-14.0, 20.0, 1.4))
-        if abs(c - 5.0) > 3.0
+        {
+            "name": f"ring{i}",
+            "center": [*(goal + 7.5 * np.array([np.cos(a), np.sin(a)])), 1.0],
+            "semi_axes": [2.0, 2.0, 2.0],
+        }
+        for i, a in enumerate(angles + gap)
+        if i not in (0, 1)
     ]
     if plug:
-        obstacles.append({"name": "plug", "center": [5.0, 0.0, 1.0], "semi_axes": [1.5, 1.5, 1.5]})
+        mid = goal + 7.5 * np.array([np.cos(gap + np.pi / 17), np.sin(gap + np.pi / 17)])
+        obstacles.append({"name": "plug", "center": [*mid, 1.0], "semi_axes": [2.0, 2.0, 2.0]})
     return coopmpc.load_scenario("paper-1").with_changes(
         {"obstacles": obstacles, "controller.guide": {"time_limit": 2.0}}
     )
 
 
-def test_no_way_is_said_before_the_run_with_the_obstacle_that_blocks_it():
-    problem = coopmpc.build(_walled(plug=True))
+def test_no_way_is_said_before_the_run_with_the_obstacles_that_block_it():
+    scenario = _walled(plug=True)
+    problem = coopmpc.build(scenario)
     ctx = GuideContext.of(problem, problem.guide)
-    with pytest.raises(NoPathError, match=r"\bplug\b.* blocks? it \(without") as err:
+    with pytest.raises(NoPathError, match=r"blocks? it \(without") as err:
         plan_path(ctx, problem.x0)
-    assert "the run was not started" in str(err.value)
-    assert isinstance(err.value, ScenarioError)
+    message = str(err.value)
+    assert "the run was not started" in message and isinstance(err.value, ScenarioError)
+    named = re.search(r": ([\w ]+?) blocks? it", message).group(1).split(" and ")
+    assert named and all(n in problem.obstacle_names for n in named)
+    for name in named:  # each named obstacle really is what blocks: without it a way is found
+        rest = [o.model_dump() for o in scenario.obstacles if o.name != name]
+        opened = coopmpc.build(scenario.with_changes({"obstacles": rest}))
+        assert plan_path(GuideContext.of(opened, opened.guide), opened.x0).length > 0
     with pytest.raises(NoPathError):
         coopmpc.run_closed_loop(problem, solver="rti", duration=0.2)
-    # without the plug the gap lets the team through
-    open_problem = coopmpc.build(_walled(plug=False))
-    found = plan_path(GuideContext.of(open_problem, open_problem.guide), open_problem.x0)
-    assert found.length > 0
 
 
 def test_free_space_counts_what_stops_the_team(context, paper1):
@@ -238,7 +250,7 @@ def test_the_cli_refuses_a_walled_in_goal_before_the_run(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["run", str(scene), "--guide", "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "no collision-free way" in err and "plug" in err and "not started" in err
+    assert "no collision-free way" in err and "blocks it" in err and "not started" in err
     assert not (out / "result.npz").exists()
 
 

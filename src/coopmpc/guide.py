@@ -183,6 +183,25 @@ class FreeSpace:
         self.blocked: dict[str, int] = {}
         self.checks = 0
         self.ignored: set[str] = set()
+        self.box = self._box(ctx, centers, ends[0], ends[1])
+
+    @staticmethod
+    def _box(ctx: GuideContext, centers: np.ndarray, x_start: np.ndarray, x_goal: np.ndarray):
+        """Where the planner searches (x, y): start, goal and every obstacle, grown by the team's
+        reach (the furthest body surface from the object at the start) and 1 m, so that every way
+        round the obstacles lies inside."""
+        system = ctx.system
+        ix, iy = system.task.index("x"), system.task.index("y")
+        body_c, body_P, _ = (np.array(v) for v in system.bodies(x_start))
+        body_P = body_P.reshape(-1, 3, 3)
+        axes = [1 / np.sqrt(np.linalg.eigvalsh(P).min()) for P in body_P]  # largest semi-axis
+        reach = max(np.linalg.norm(c[:2] - x_start[[ix, iy]]) + a for c, a in zip(body_c, axes, strict=True))
+        points = [x_start[[ix, iy]], x_goal[[ix, iy]]]
+        for c, P in zip(centers, ctx.situation.obstacle_shape, strict=True):
+            r = 1 / np.sqrt(np.linalg.eigvalsh(P).min())
+            points += [c[:2] - r, c[:2] + r]
+        points = np.array(points)
+        return points.min(axis=0) - reach - 1.0, points.max(axis=0) + reach + 1.0
 
     def free(self, xy: np.ndarray) -> bool:
         self.checks += 1
@@ -218,13 +237,6 @@ class GuidePath:
         return float(np.sum(np.linalg.norm(np.diff(self.xy, axis=0), axis=1)))
 
 
-def _planning_box(start: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Where the planner searches: the box of start and goal grown by half their distance, at
-    least 4 m."""
-    margin = max(4.0, 0.5 * float(np.linalg.norm(goal - start)))
-    return np.minimum(start, goal) - margin, np.maximum(start, goal) + margin
-
-
 def _search(
     space_check: FreeSpace, start: np.ndarray, goal: np.ndarray, settings: GuideSettings, time_limit: float
 ) -> np.ndarray | None:
@@ -239,7 +251,7 @@ def _search(
         ou.RNG.setSeed(settings.seed + 1)
         _SEEDED = True
     space = ob.RealVectorStateSpace(2)
-    lo, hi = _planning_box(start, goal)
+    lo, hi = space_check.box
     bounds = ob.RealVectorBounds(2)
     for k in range(2):
         bounds.setLow(k, float(lo[k]))

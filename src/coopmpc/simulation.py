@@ -429,15 +429,16 @@ def _run(
     duration = problem.duration if duration is None else duration
     if duration <= 0:
         raise ValueError(f"duration must be positive, got {duration}")
+    reference = context = None
+    if problem.guide is not None:  # no way found: NoPathError, before anything is built or run
+        context = GuideContext.of(problem, problem.guide)
+        reference = planned(context, problem.x0)
     ocp = problem.ocp()
     # the scenario's options are its own solver's; another back-end takes only those given here
     base_options = problem.solver_options if solver == problem.solver else {}
     backend = make_backend(solver, ocp, {**base_options, **(solver_options or {})}, problem.time_limit)
     estimator = None if problem.estimator is None else LoadEstimator(ocp, problem.estimator)
-    guide = None
-    if problem.guide is not None:  # no way found: NoPathError, before the run
-        context = GuideContext.of(problem, problem.guide)
-        guide = Guide(context, ocp, planned(context, problem.x0))
+    guide = None if reference is None else Guide(context, ocp, reference)
     controller = Controller(ocp, backend, problem.error_margin, estimator, guide)
     interrupts.check()  # a signal CasADi swallowed while building (an nlpsol's set-up) stops here
     truth = problem.plant
