@@ -150,7 +150,7 @@ def _walled(plug: bool) -> coopmpc.Scenario:
         mid = goal + 7.5 * np.array([np.cos(gap + np.pi / 17), np.sin(gap + np.pi / 17)])
         obstacles.append({"name": "plug", "center": [*mid, 1.0], "semi_axes": [2.0, 2.0, 2.0]})
     return coopmpc.load_scenario("paper-1").with_changes(
-        {"obstacles": obstacles, "controller.guide": {"time_limit": 2.0}}
+        {"obstacles": obstacles, "controller.guide": {}}
     )
 
 

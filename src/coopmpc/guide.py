@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from coopmpc.constraints import COLLISION_KINDS, ConstraintSet, collision_pairs, obstacle_env
+from coopmpc.constraints import COLLISION_KINDS, ConstraintSet, bound_scale, collision_pairs, obstacle_env
 from coopmpc.ocp import OcpConfig, OptimalControlProblem, Situation
 from coopmpc.scenario import ScenarioError
 from coopmpc.system import System
@@ -93,6 +93,7 @@ class GuideContext:
     q_start: np.ndarray  # the formation the team keeps (the start's)
     pose_start: np.ndarray
     settings: GuideSettings
+    initial_margin: float = 0.05  # the controller's error_margin.initial
 
     @classmethod
     def of(cls, problem: Problem, settings: GuideSettings) -> GuideContext:
@@ -107,6 +108,7 @@ class GuideContext:
             problem.x0[2 * m :].copy(),
             problem.x0[:m].copy(),
             settings,
+            problem.error_margin[2],
         )
 
 
@@ -160,6 +162,21 @@ class Placement:
         return self.system.state(pose, np.zeros(self.system.m), q), residual
 
 
+def guide_margin(ctx: GuideContext, cs: ConstraintSet, env: np.ndarray, ends: list[np.ndarray]) -> np.ndarray:
+    """How far inside the OCP's bounds (tightened by ``backoff``) the guide keeps every state row:
+    the clearances at the ellipsoids grown by ``inflation`` (h = F* - 1 >= inflation^2 - 1), the
+    other rows at the controller's first error margin (``error_margin.initial`` of the bound's
+    size), and never more than half of what the start or the goal leave."""
+    lo, hi = cs.tightened(ctx.situation.limits.backoff)
+    collision = np.array([k in COLLISION_KINDS for k in cs.kinds])
+    wanted = np.where(
+        collision, ctx.settings.inflation**2 - 1 - lo, ctx.initial_margin * bound_scale(cs.lower, cs.upper)
+    )
+    g = np.array([cs(x, env) for x in ends])
+    room = np.min(np.minimum(g - lo, hi - g), axis=0)
+    return np.clip(np.minimum(wanted, 0.5 * room), 0.0, None)
+
+
 class FreeSpace:
     """Whether the team placed at an object position meets every state constraint, and which
     obstacle (or bound) stops it where it does not (counted, for :class:`NoPathError`)."""
@@ -170,12 +187,8 @@ class FreeSpace:
         self.cs = ctx.state_set.with_limits(ctx.system, s.limits)
         self.env = obstacle_env(centers, s.obstacle_shape)
         lo, hi = self.cs.tightened(s.limits.backoff)
-        collision = np.array([k in COLLISION_KINDS for k in self.cs.kinds])
-        wanted = ctx.settings.inflation**2 - 1  # h = F* - 1 >= wanted: disjoint when grown by inflation
-        at_ends = np.min([self.cs(x, self.env) for x in ends], axis=0)
-        # never ask more clearance than the start and the goal have
-        lo[collision] = np.minimum(wanted, 0.5 * np.maximum(at_ends[collision], 0.0))
-        self.lower, self.upper = lo, hi
+        margin = guide_margin(ctx, self.cs, self.env, ends)
+        self.lower, self.upper = lo + margin, hi - margin
         pairs = collision_pairs(ctx.system.n_agents, len(ctx.obstacle_names))
         self.blocker = [ctx.obstacle_names[pair[3]] if pair[3] is not None else None for pair in pairs] + [
             None
@@ -323,7 +336,7 @@ def _blocking(
     opened = []
     for name in obstacles:
         space.ignored = {name}
-        if _search(space, start, goal, ctx.settings, max(0.5, ctx.settings.time_limit / 4)) is not None:
+        if _search(space, start, goal, ctx.settings, ctx.settings.time_limit) is not None:
             opened.append(name)
     space.ignored = set()
     head = (
@@ -456,6 +469,10 @@ def optimise_reference(
     situation = ctx.situation
     if centers is not None:
         situation = replace(situation, obstacle_center=np.asarray(centers, float))
+    cs = ctx.state_set.with_limits(system, situation.limits)
+    env = obstacle_env(situation.obstacle_center, situation.obstacle_shape)
+    # the reference keeps inside what the controller will allow: the clearances and margins of the path
+    situation = replace(situation, state_margin=guide_margin(ctx, cs, env, [x_start, ctx.x_goal]))
     config = replace(
         ctx.config,
         h=h,
