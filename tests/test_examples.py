@@ -53,3 +53,25 @@ def test_the_unknown_load_example_estimates_the_load(tmp_path):
     result = coopmpc.load_result(tmp_path / "run")
     truth = result.meta["true_parameters"][0]
     assert truth == 0.52 and abs(result.estimate[-1, 0] - truth) < abs(0.4 - truth)
+
+
+def test_the_cluttered_example_plans_its_way_round(tmp_path):
+    """examples/cluttered.yaml as a user runs it: the guide plans before the run, its path goes
+    round the spheres (away from the straight line), and the loop tracks it."""
+    done = subprocess.run(
+        [sys.executable, "-m", "coopmpc.cli", "run", str(EXAMPLES / "cluttered.yaml"), "--solver", "rti",
+         "--duration", "3.0", "--out", str(tmp_path / "run"), "--quiet", "--no-plots"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    import numpy as np
+
+    import coopmpc
+
+    result = coopmpc.load_result(tmp_path / "run")
+    assert result.complete, done.stderr[-2000:]
+    path = np.asarray(result.meta["guide"]["references"][0]["path"])
+    start, goal = path[0], path[-1]
+    d = (goal - start) / np.linalg.norm(goal - start)
+    off_line = np.abs((path - start) @ np.array([-d[1], d[0]]))
+    assert off_line.max() > 1.0
+    assert np.all(np.diff(result.reference_time) >= 0) and result.reference_time[-1] > 2.0
