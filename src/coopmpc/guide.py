@@ -46,6 +46,9 @@ if TYPE_CHECKING:
 
 _SEEDED = False
 
+#: How many obstacles (those that rejected the most placements) a failed plan is tried without.
+PROBES = 5
+
 #: The planners offered by name (OMPL's geometric planners).
 PLANNERS = ("rrtconnect", "rrtstar", "informedrrtstar", "prmstar", "bitstar")
 
@@ -332,7 +335,7 @@ def _blocking(
 ) -> str:
     """Why no path: the obstacles without which one exists, else what stopped the search most."""
     counted = sorted(space.blocked.items(), key=lambda kv: -kv[1])
-    obstacles = [name for name, _ in counted if name in ctx.obstacle_names][:3]
+    obstacles = [name for name, _ in counted if name in ctx.obstacle_names][:PROBES]
     opened = []
     for name in obstacles:
         space.ignored = {name}
