@@ -56,6 +56,8 @@ class Metrics:
     mass_estimate_error_final: float = float("nan")
     mass_estimate_final: float = float("nan")  # kg, and the plant's true mass
     mass_true: float = float("nan")
+    #: the guide in one line (its first path and reference, the replans), None without a guide
+    guide: str | None = None
 
     @property
     def ok(self) -> bool:
@@ -211,7 +213,24 @@ def compute_metrics(result: Result) -> Metrics:
         samples=len(st),
         notes=notes,
         **_mass_estimate_errors(result),
+        guide=_guide_summary(meta.get("guide")),
     )
+
+
+def _guide_summary(guide: dict | None) -> str | None:
+    """The guide's first path and reference, and its replans, in one line."""
+    if not guide:
+        return None
+    first = guide["references"][0]
+    line = (
+        f"path {first['path_length']:.1f} m planned in {first['plan_time']:.1f} s ({first['planner']}), "
+        f"reference {'optimised' if first['optimised'] else 'NOT optimised (kinematic)'} in "
+        f"{first['optimise_time']:.1f} s"
+    )
+    replans = guide["replans"]
+    taken = sum(bool(e.get("taken")) for e in replans)
+    reasons = "; ".join(f"{e['t_asked']:.1f} s: {e['reason']}" for e in replans[:3])
+    return line + f"; {len(replans)} replans asked, {taken} taken" + (f" ({reasons})" if replans else "")
 
 
 def _mass_estimate_errors(result: Result) -> dict[str, float]:
@@ -278,6 +297,7 @@ def format_metrics(m: Metrics) -> str:
             if np.isfinite(m.mass_estimate_error_final)
             else []
         ),
+        *([("guide", m.guide)] if m.guide else []),
         ("verdict", "OK" if m.ok else "NOT OK"),
     ]
     if m.first_failure:
