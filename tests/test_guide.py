@@ -149,9 +149,7 @@ def _walled(plug: bool) -> coopmpc.Scenario:
     if plug:
         mid = goal + 7.5 * np.array([np.cos(gap + np.pi / 17), np.sin(gap + np.pi / 17)])
         obstacles.append({"name": "plug", "center": [*mid, 1.0], "semi_axes": [2.0, 2.0, 2.0]})
-    return coopmpc.load_scenario("paper-1").with_changes(
-        {"obstacles": obstacles, "controller.guide": {}}
-    )
+    return coopmpc.load_scenario("paper-1").with_changes({"obstacles": obstacles, "controller.guide": {}})
 
 
 def test_no_way_is_said_before_the_run_with_the_obstacles_that_block_it():
@@ -276,5 +274,22 @@ def test_an_obstacle_moved_onto_the_reference_asks_for_a_new_guide(paper1, refer
         guide.update(x)
         assert guide._job is not None
         assert guide.events[-1]["reason"].startswith("sphere moved onto the reference")
+    finally:
+        guide.close()
+
+
+def test_a_team_that_stops_making_progress_asks_for_a_new_guide(paper1):
+    nu = paper1.system.nu
+    X = np.tile(paper1.x0, (41, 1))
+    X[:, 0] += np.linspace(0.0, 10.0, 41)  # 0.5 m/s along x, nodes every 0.5 s
+    ref = Reference(0.5, X, np.zeros((40, nu)), paper1.x_des, np.zeros(nu), 0, 1)
+    guide = Guide(GuideContext.of(paper1, GuideSettings(replan_after=1.0)), paper1.ocp(), ref)
+    x = paper1.x0.copy()
+    try:
+        for _ in range(10):  # the first second: too early to judge
+            guide.update(x)
+        assert guide._job is None
+        guide.update(x)
+        assert guide._job is not None and guide.events[-1]["reason"].startswith("stalled")
     finally:
         guide.close()
