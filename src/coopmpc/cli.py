@@ -151,11 +151,17 @@ def _cmd_check(args: argparse.Namespace) -> int:
     from coopmpc.scenario import load_scenario
 
     sc = load_scenario(args.file)
-    s = build(sc).system
+    problem = build(sc)
+    s = problem.system
     print(
         f"{args.file}: valid scenario '{sc.name}': {s.n_agents} agents, {len(sc.obstacles)} obstacles, "
         f"state {s.nx}, input {s.nu}, horizon {sc.controller.intervals} x {sc.controller.h} s"
     )
+    if problem.guide is not None:  # a goal with no way to it is refused here too (NoPathError)
+        from coopmpc.guide import GuideContext, plan_path
+
+        path = plan_path(GuideContext.of(problem, problem.guide), problem.x0)
+        print(f"guide: a way of {path.length:.1f} m found in {path.plan_time:.1f} s ({path.planner})")
     return 0
 
 
@@ -211,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("dir")
     p.add_argument("--out", help="folder for the PNG files (default: next to the result)")
     p.set_defaults(func=_cmd_plot)
-    p = sub.add_parser("check", help="validate a scenario file")
+    p = sub.add_parser("check", help="validate a scenario file (and, with a guide, plan its way)")
     p.add_argument("file")
     p.set_defaults(func=_cmd_check)
     from coopmpc import bench
