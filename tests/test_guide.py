@@ -248,12 +248,12 @@ def test_the_cli_refuses_a_walled_in_goal_before_the_run(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["run", str(scene), "--guide", "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "no collision-free way" in err and "blocks it" in err and "not started" in err
+    assert "no collision-free way" in err and re.search("blocks? it", err) and "not started" in err
     assert not (out / "result.npz").exists()
     data["controller"]["guide"] = {}
     scene.write_text(yaml.safe_dump(data))
     assert main(["check", str(scene)]) == 2  # check plans the way too
-    assert "blocks it" in capsys.readouterr().err
+    assert re.search("blocks? it", capsys.readouterr().err)
 
 
 def test_a_query_planned_in_its_own_process_gives_the_same_path_each_time(paper1):
