@@ -64,7 +64,8 @@ class GuideSettings:
     obstacle ellipsoid is grown by for the path and the reference (at most what the start and
     goal leave); ``speed`` m/s of the object along the path (None: half the slowest base
     speed bound); ``interval`` s, the reference's coarse interval; ``deviation`` m from the
-    reference that asks for a new guide; ``seed`` of the planner's random numbers.
+    reference that asks for a new guide; ``seed`` of the planner's random numbers;
+    ``optimise_time_limit`` s of IPOPT for the reference (the kinematic one is kept if it runs out).
     """
 
     planner: str = "rrtconnect"
@@ -76,6 +77,7 @@ class GuideSettings:
     interval: float = 0.5
     deviation: float = 1.0
     seed: int = 0
+    optimise_time_limit: float = 120.0
 
 
 class NoPathError(ScenarioError):
@@ -469,7 +471,9 @@ def optimise_reference(
     X[:, m : 2 * m] = np.gradient(X[:, :m], h, axis=0)  # the object's velocity along the timed path
     X[0], X[-1] = x_start, ctx.x_goal
     M = len(X) - 1
-    situation = ctx.situation
+    # the obstacles where they are now, as the path was planned: one that moves is the NMPC's
+    # to predict, and the guide's to replan for when it meets the reference (Guide._blocked_ahead)
+    situation = replace(ctx.situation, obstacle_velocity=np.zeros_like(ctx.situation.obstacle_velocity))
     if centers is not None:
         situation = replace(situation, obstacle_center=np.asarray(centers, float))
     cs = ctx.state_set.with_limits(system, situation.limits)
@@ -491,7 +495,8 @@ def optimise_reference(
     U = np.array([system.holding_wrench(x, situation.theta) for x in X[:-1]])
     U = np.clip(U, ocp.u_lower, ocp.u_upper)
     ocp.set_reference(X, U)
-    backend = make_backend("ipopt", ocp, {"compile": False, "ipopt.max_iter": 500})
+    options = {"compile": False, "ipopt.max_iter": 500}
+    backend = make_backend("ipopt", ocp, options, settings.optimise_time_limit)
     build = time.perf_counter() - t0
     sol = backend.solve(x_start, ocp.layout.pack(X, U), None)
     info = {

@@ -365,6 +365,9 @@ class GuideSpec(Strict):
     interval: float = Field(0.5, gt=0, le=10, description="the reference's interval [s]")
     deviation: float = Field(1.0, gt=0, le=1e3, description="distance from the reference that replans [m]")
     seed: int = Field(0, ge=0, description="seed of the planner's random numbers")
+    optimise_time_limit: float = Field(
+        120.0, gt=0, le=36000, description="IPOPT's time for the reference [s]; then the kinematic one"
+    )
 
 
 class ControllerSpec(Strict):
