@@ -297,3 +297,20 @@ def test_a_team_that_stops_making_progress_asks_for_a_new_guide(paper1):
         assert guide._job is not None and guide.events[-1]["reason"].startswith("stalled")
     finally:
         guide.close()
+
+
+def test_a_paced_replan_is_taken_no_earlier_than_its_planning_took(paper1, reference):
+    guide = Guide(
+        GuideContext.of(paper1, GuideSettings(replan_after=1.0)), paper1.ocp(), reference, paced=True
+    )
+    x = paper1.x0.copy()
+    guide._start(x, "asked by the test")
+    try:
+        while guide._job is not None:
+            guide.update(x)
+    finally:
+        guide.close()
+    event = guide.events[-1]
+    assert event["taken"] and event["wall"] > 0.1
+    # taken at the first sample whose simulated time since the ask covers the planning's wall time
+    assert event["wall"] <= event["t_ready"] - event["t_asked"] < event["wall"] + 2 * guide.h

@@ -588,14 +588,22 @@ class Guide:
     ``tau`` (at most one sample per sample, slower when the team lags by more than 0.2 m,
     stopped at 0.4 m), asks for a new guide when needed and sets the OCP's reference window.
     ``events`` lists the replans (sample time asked, why, when taken, planning figures).
+
+    ``paced``: in a simulation, a replan is taken no earlier in simulated time than its planning
+    took in wall time, and the simulation waits while it runs ahead of the wall clock: the loop
+    sees the replan when a controller running in real time would (the simulator sets it). In a
+    loop of your own, which runs in real time, leave it off: a replan is taken once it is ready.
     """
 
     LAG = 0.2  # m of lag at which the reference's clock starts waiting for the team
     AHEAD = 5.0  # s of the reference checked against the obstacles where they are (or go)
     CHECK_EVERY = 5  # samples between those checks
 
-    def __init__(self, ctx: GuideContext, ocp: OptimalControlProblem, reference: Reference) -> None:
+    def __init__(
+        self, ctx: GuideContext, ocp: OptimalControlProblem, reference: Reference, paced: bool = False
+    ) -> None:
         self.ctx, self.ocp, self.reference = ctx, ocp, reference
+        self.paced = paced
         self.settings = ctx.settings
         self.h = ocp.h
         self.k = 0  # samples so far
@@ -604,7 +612,8 @@ class Guide:
         self.since = 0  # the sample the reference in force was taken at
         self.events: list[dict[str, Any]] = []
         self.references: list[Reference] = [reference]
-        self._job: tuple[PlanningJob, int, str] | None = None
+        self._job: tuple[PlanningJob, int, float] | None = None  # the job, its sample, its wall start
+        self._ready_after: float | None = None  # wall s the job in flight took (paced)
         self._planned_centers = ocp.situation.obstacle_center.copy()
 
     def update(self, x: np.ndarray) -> float:
@@ -668,17 +677,32 @@ class Guide:
     def _start(self, x: np.ndarray, reason: str) -> None:
         centers = self.ocp.situation.obstacle_center.copy()
         self._planned_centers = centers
-        self._job = (PlanningJob(self.ctx, x, centers), self.k, reason)
+        self._job = (PlanningJob(self.ctx, x, centers), self.k, time.perf_counter())
         self.events.append({"t_asked": self.k * self.h, "reason": reason})
+
+    def _arrived(self) -> bool:
+        """Whether the replan in flight is to be taken now (see ``paced``)."""
+        job, k0, wall0 = self._job
+        if not self.paced:
+            return job.ready()
+        simulated = (self.k - k0) * self.h
+        while self._ready_after is None and time.perf_counter() - wall0 < simulated:
+            if job.conn.poll(0.01):  # the simulation is ahead of the wall clock: wait for the planner
+                break
+        if self._ready_after is None and job.ready():
+            self._ready_after = time.perf_counter() - wall0
+        return self._ready_after is not None and simulated >= self._ready_after
 
     def _collect(self, x: np.ndarray) -> None:
         """Take a finished replan: its reference from the team's position now."""
-        if self._job is None or not self._job[0].ready():
+        if self._job is None or not self._arrived():
             return
-        job, k0, _ = self._job
+        job, k0, wall0 = self._job
         self._job = None
         event = self.events[-1]
         event["t_ready"] = self.k * self.h
+        event["wall"] = self._ready_after if self.paced else time.perf_counter() - wall0
+        self._ready_after = None
         try:
             value = job.result()
         except (NoPathError, RuntimeError) as e:
@@ -710,3 +734,4 @@ class Guide:
         if self._job is not None:
             self._job[0].cancel()
             self._job = None
+            self._ready_after = None

@@ -438,7 +438,7 @@ def _run(
     base_options = problem.solver_options if solver == problem.solver else {}
     backend = make_backend(solver, ocp, {**base_options, **(solver_options or {})}, problem.time_limit)
     estimator = None if problem.estimator is None else LoadEstimator(ocp, problem.estimator)
-    guide = None if reference is None else Guide(context, ocp, reference)
+    guide = None if reference is None else Guide(context, ocp, reference, paced=True)
     controller = Controller(ocp, backend, problem.error_margin, estimator, guide)
     interrupts.check()  # a signal CasADi swallowed while building (an nlpsol's set-up) stops here
     truth = problem.plant
