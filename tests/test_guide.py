@@ -6,7 +6,6 @@ blocks it, a replan in the background is taken, and the guided closed loop stays
 from __future__ import annotations
 
 import re
-import time
 
 import numpy as np
 import pytest
@@ -22,6 +21,7 @@ from coopmpc.guide import (
     NoPathError,
     Placement,
     Reference,
+    kinematic_reference,
     optimise_reference,
     plan_path,
 )
@@ -45,7 +45,7 @@ def path(context, paper1):
 
 @pytest.fixture(scope="module")
 def reference(context, path, paper1):
-    return optimise_reference(context, path, paper1.x0)
+    return optimise_reference(context, kinematic_reference(context, path, paper1.x0), paper1.x0)
 
 
 def test_regulation_is_the_reference_that_sits_at_the_goal(paper1):
@@ -193,24 +193,24 @@ def test_the_clock_waits_for_a_team_that_lags(paper1):
     assert nx == X.shape[1]
 
 
-def test_a_replan_in_the_background_is_taken(paper1, reference):
+def test_a_replan_in_the_background_is_taken_kinematic_first_then_optimised(paper1, reference):
     ctx = GuideContext.of(paper1, GuideSettings(replan_after=1.0))
     ocp = paper1.ocp()
     guide = Guide(ctx, ocp, reference)
     x = paper1.x0.copy()
     guide._start(x, "asked by the test")
     job = guide._job[0]
-    job.process.join(timeout=300)
-    deadline = time.time() + 30
-    while not job.ready() and time.time() < deadline:
-        time.sleep(0.1)
+    job.process.join(timeout=300)  # both answers sent
     guide.update(x)
     assert guide._job is None
     event = guide.events[-1]
-    assert event["taken"], event
-    assert len(guide.references) == 2 and guide.reference is guide.references[1]
+    assert event["taken"] and event["optimised"], event
+    assert event["wall_kinematic"] <= event["wall_optimised"]
+    kinematic, optimised = guide.references[1:]
+    assert not kinematic.info["optimised"] and optimised.info["optimised"]
+    assert guide.reference is optimised
     summary = guide.summary()
-    assert [r["t_taken"] for r in summary["references"]] == [0.0, event["t_ready"]]
+    assert [r["t_taken"] for r in summary["references"]] == [0.0, 0.0, 0.0]
 
 
 def test_the_guided_closed_loop_stays_admissible_and_records_the_guide(tmp_path):
@@ -311,6 +311,9 @@ def test_a_paced_replan_is_taken_no_earlier_than_its_planning_took(paper1, refer
     finally:
         guide.close()
     event = guide.events[-1]
-    assert event["taken"] and event["wall"] > 0.1
-    # taken at the first sample whose simulated time since the ask covers the planning's wall time
-    assert event["wall"] <= event["t_ready"] - event["t_asked"] < event["wall"] + 2 * guide.h
+    assert event["taken"] and event["wall_optimised"] > 0.1
+    # each answer taken at the first sample whose simulated time since the ask covers its wall time
+    for key in ("kinematic", "optimised"):
+        waited = event[f"t_{key}"] - event["t_asked"]
+        assert event[f"wall_{key}"] <= waited + 1e-9 < event[f"wall_{key}"] + 2 * guide.h
+    assert guide.taken_at == [0.0, event["t_kinematic"], event["t_optimised"]]

@@ -36,7 +36,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from coopmpc.constraints import COLLISION_KINDS, ConstraintSet, bound_scale, collision_pairs, obstacle_env
+from coopmpc.constraints import (
+    COLLISION_KINDS,
+    ConstraintSet,
+    bound_scale,
+    collision_pairs,
+    input_bounds,
+    obstacle_env,
+)
 from coopmpc.ocp import OcpConfig, OptimalControlProblem, Situation
 from coopmpc.scenario import ScenarioError
 from coopmpc.system import System
@@ -446,15 +453,9 @@ def _default_speed(ctx: GuideContext) -> float:
     return 0.5 * float(finite.min()) if finite.size else 0.5
 
 
-def optimise_reference(
-    ctx: GuideContext, path: GuidePath, x_start: np.ndarray, centers: np.ndarray | None = None
-) -> Reference:
-    """The reference along a path: the path timed, placed (the kinematic reference), then the
-    long-horizon OCP (the same model and constraints, intervals of ``interval`` s) solved by
-    ipopt from it. When ipopt does not converge with every slack zero, the kinematic
-    reference is kept and ``info['optimised']`` says so."""
-    from coopmpc.solvers import make_backend
-
+def kinematic_reference(ctx: GuideContext, path: GuidePath, x_start: np.ndarray) -> Reference:
+    """The path timed by a trapezoidal speed profile and placed: the team's states along it (the
+    object's velocity from the timing), held by the holding wrench; from x_start to the goal."""
     settings, system = ctx.settings, ctx.system
     m = system.m
     h = settings.interval
@@ -470,7 +471,35 @@ def optimise_reference(
     X = np.array(X)
     X[:, m : 2 * m] = np.gradient(X[:, :m], h, axis=0)  # the object's velocity along the timed path
     X[0], X[-1] = x_start, ctx.x_goal
-    M = len(X) - 1
+    theta = ctx.situation.theta
+    u_lower, u_upper, _, _ = input_bounds(ctx.situation.limits, ctx.config.input_set)
+    U = np.clip([system.holding_wrench(x, theta) for x in X[:-1]], u_lower, u_upper)
+    info = {
+        "plan_time": path.plan_time,
+        "planner": path.planner,
+        "checks": path.checks,
+        "path_length": path.length,
+        "path": path.xy.tolist(),
+        "optimise_time": 0.0,
+        "optimiser_status": "not optimised (the kinematic reference)",
+        "optimised": False,
+        "max_slack": float("nan"),
+    }
+    u_goal = system.holding_wrench(ctx.x_goal, theta)
+    return Reference(h, X, U, ctx.x_goal, u_goal, placement.ix, placement.iy, info)
+
+
+def optimise_reference(
+    ctx: GuideContext, kinematic: Reference, x_start: np.ndarray, centers: np.ndarray | None = None
+) -> Reference:
+    """The kinematic reference made dynamically feasible: the long-horizon OCP (the same model
+    and constraints, intervals of ``interval`` s) solved by ipopt from it. When ipopt does not
+    converge with every slack zero, the kinematic reference is kept and ``info['optimised']``
+    says so."""
+    from coopmpc.solvers import make_backend
+
+    settings, system = ctx.settings, ctx.system
+    X, U = kinematic.X, kinematic.U
     # the obstacles where they are now, as the path was planned: one that moves is the NMPC's
     # to predict, and the guide's to replan for when it meets the reference (Guide._blocked_ahead)
     situation = replace(ctx.situation, obstacle_velocity=np.zeros_like(ctx.situation.obstacle_velocity))
@@ -482,9 +511,9 @@ def optimise_reference(
     situation = replace(situation, state_margin=guide_margin(ctx, cs, env, [x_start, ctx.x_goal]))
     config = replace(
         ctx.config,
-        h=h,
-        intervals=M,
-        rk_substeps=max(ctx.config.rk_substeps, int(np.ceil(h / 0.125))),
+        h=kinematic.h,
+        intervals=len(X) - 1,
+        rk_substeps=max(ctx.config.rk_substeps, int(np.ceil(kinematic.h / 0.125))),
         barrier=False,
         terminal_alpha=None,
         soft=True,
@@ -492,19 +521,13 @@ def optimise_reference(
     )
     t0 = time.perf_counter()
     ocp = OptimalControlProblem(system, config, situation, ctx.obstacle_names, ctx.state_set)
-    U = np.array([system.holding_wrench(x, situation.theta) for x in X[:-1]])
-    U = np.clip(U, ocp.u_lower, ocp.u_upper)
     ocp.set_reference(X, U)
     options = {"compile": False, "ipopt.max_iter": 500}
     backend = make_backend("ipopt", ocp, options, settings.optimise_time_limit)
     build = time.perf_counter() - t0
     sol = backend.solve(x_start, ocp.layout.pack(X, U), None)
     info = {
-        "plan_time": path.plan_time,
-        "planner": path.planner,
-        "checks": path.checks,
-        "path_length": path.length,
-        "path": path.xy.tolist(),
+        **kinematic.info,
         "optimise_time": build + sol.solve_time,
         "optimiser_status": sol.status,
         "optimised": bool(sol.success),
@@ -512,12 +535,13 @@ def optimise_reference(
     }
     if sol.success:
         X, U = ocp.layout.unpack(sol.w)
-    return Reference(h, X, U, ctx.x_goal, ocp.u_hold.copy(), placement.ix, placement.iy, info)
+    return replace(kinematic, X=X, U=U, info=info)
 
 
 def plan_reference(ctx: GuideContext, x_start: np.ndarray, centers: np.ndarray | None = None) -> Reference:
     """Path and reference from a state (raises :class:`NoPathError`)."""
-    return optimise_reference(ctx, plan_path(ctx, x_start, centers), x_start, centers)
+    kinematic = kinematic_reference(ctx, plan_path(ctx, x_start, centers), x_start)
+    return optimise_reference(ctx, kinematic, x_start, centers)
 
 
 # ---------------------------------------------------------------------------- tracking it
@@ -526,7 +550,9 @@ def _planning_child(conn, ctx: GuideContext, x: np.ndarray, centers: np.ndarray 
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
-        conn.send(("ok", plan_reference(ctx, x, centers)))
+        kinematic = kinematic_reference(ctx, plan_path(ctx, x, centers), x)
+        conn.send(("kinematic", kinematic))  # at once: a guide to follow while it is optimised
+        conn.send(("ok", optimise_reference(ctx, kinematic, x, centers)))
     except NoPathError as e:
         conn.send(("no path", str(e)))
     except Exception as e:  # noqa: BLE001 - any failure goes back as a message
@@ -536,9 +562,11 @@ def _planning_child(conn, ctx: GuideContext, x: np.ndarray, centers: np.ndarray 
 
 
 class PlanningJob:
-    """:func:`plan_reference` in a forked process. The loop goes on while it runs, and every
-    query starts from OMPL's state as it was before any planning in this process, seeded by
-    ``settings.seed``: a path depends on its query alone, not on the queries before it."""
+    """:func:`plan_reference` in a forked process, which sends two answers: the kinematic
+    reference as soon as the path is found, then the optimised one. The loop goes on while it
+    runs, and every query starts from OMPL's state as it was before any planning in this
+    process, seeded by ``settings.seed``: a path depends on its query alone, not on the
+    queries before it."""
 
     def __init__(self, ctx: GuideContext, x: np.ndarray, centers: np.ndarray | None = None) -> None:
         fork = multiprocessing.get_context("fork")
@@ -546,17 +574,26 @@ class PlanningJob:
         self.process = fork.Process(target=_planning_child, args=(child, ctx, x.copy(), centers), daemon=True)
         self.process.start()
         child.close()
+        self.done = False  # the last answer has come
 
-    def ready(self) -> bool:
-        """Whether the answer has arrived (or the process has ended)."""
-        return self.conn.poll()
-
-    def result(self) -> Reference:
-        """The reference (waits for it); :class:`NoPathError` when no way was found."""
+    def receive(self, wait: float = 0.0) -> tuple[str, Any] | None:
+        """The next answer, ``(status, value)`` with status ``kinematic``, ``ok`` (the optimised
+        reference), ``no path`` or ``failed`` (a message); None if none came within ``wait`` s."""
+        if self.done or not self.conn.poll(wait):
+            return None
         try:
             status, value = self.conn.recv()
         except EOFError:
             status, value = "failed", "the planning process ended without an answer"
+        self.done = status != "kinematic"
+        return status, value
+
+    def result(self) -> Reference:
+        """The optimised reference (waits for it); :class:`NoPathError` when no way was found."""
+        while True:
+            status, value = self.receive(wait=None)
+            if status != "kinematic":
+                break
         self.cancel()
         if status == "no path":
             raise NoPathError(value)
@@ -613,7 +650,8 @@ class Guide:
         self.events: list[dict[str, Any]] = []
         self.references: list[Reference] = [reference]
         self._job: tuple[PlanningJob, int, float] | None = None  # the job, its sample, its wall start
-        self._ready_after: float | None = None  # wall s the job in flight took (paced)
+        self._inbox: list[tuple[float, str, Any]] = []  # answers come, not yet due (wall s, status, value)
+        self.taken_at = [0.0]  # simulated time each reference was taken at
         self._planned_centers = ocp.situation.obstacle_center.copy()
 
     def update(self, x: np.ndarray) -> float:
@@ -680,51 +718,62 @@ class Guide:
         self._job = (PlanningJob(self.ctx, x, centers), self.k, time.perf_counter())
         self.events.append({"t_asked": self.k * self.h, "reason": reason})
 
-    def _arrived(self) -> bool:
-        """Whether the replan in flight is to be taken now (see ``paced``)."""
+    def _answers(self) -> list[tuple[str, Any]]:
+        """The answers of the replan in flight to act on now (see ``paced``), in order."""
         job, k0, wall0 = self._job
-        if not self.paced:
-            return job.ready()
         simulated = (self.k - k0) * self.h
-        while self._ready_after is None and time.perf_counter() - wall0 < simulated:
-            if job.conn.poll(0.01):  # the simulation is ahead of the wall clock: wait for the planner
+        while not job.done:
+            answer = job.receive()
+            if answer is not None:
+                self._inbox.append((time.perf_counter() - wall0, *answer))
+                continue
+            if not self.paced or time.perf_counter() - wall0 >= simulated:
                 break
-        if self._ready_after is None and job.ready():
-            self._ready_after = time.perf_counter() - wall0
-        return self._ready_after is not None and simulated >= self._ready_after
+            job.conn.poll(0.01)  # the simulation is ahead of the wall clock: wait for the planner
+        due = [a for a in self._inbox if not self.paced or a[0] <= simulated]
+        self._inbox = self._inbox[len(due) :]
+        return due
 
     def _collect(self, x: np.ndarray) -> None:
-        """Take a finished replan: its reference from the team's position now."""
-        if self._job is None or not self._arrived():
+        """Take what a replan has sent: the kinematic reference at once, the optimised one when it
+        comes, each from the team's position now."""
+        if self._job is None:
             return
-        job, k0, wall0 = self._job
-        self._job = None
+        job, k0, _ = self._job
         event = self.events[-1]
-        event["t_ready"] = self.k * self.h
-        event["wall"] = self._ready_after if self.paced else time.perf_counter() - wall0
-        self._ready_after = None
-        try:
-            value = job.result()
-        except (NoPathError, RuntimeError) as e:
-            event["taken"], event["error"] = False, str(e)
-            self.since = self.k  # try again after another replan_after
-            return
-        elapsed = (self.k - k0) * self.h
-        xy = np.array([x[value.ix], x[value.iy]])
-        self.reference, self.since = value, self.k
-        self.references.append(value)
-        self.tau = value.nearest_time(xy, 0.0, elapsed + self.h, self.h / 2)
-        event.update(taken=True, **{k: v for k, v in value.info.items() if k != "path"})
+        for wall, status, value in self._answers():
+            t = self.k * self.h
+            if status in ("kinematic", "ok"):
+                self._take(value, x, (self.k - k0) * self.h)
+                key = "kinematic" if status == "kinematic" else "optimised"
+                event.update({f"t_{key}": t, f"wall_{key}": wall, "taken": True})
+                if status == "ok":
+                    event.update({k: v for k, v in value.info.items() if k != "path"})
+            else:
+                event.update({"t_failed": t, "error": value})
+                event.setdefault("taken", False)
+                self.since = self.k  # try again after another replan_after
+        if job.done and not self._inbox:
+            job.cancel()
+            self._job = None
+
+    def _take(self, reference: Reference, x: np.ndarray, elapsed: float) -> None:
+        """Track ``reference`` from now; its clock at its time nearest the team (planned
+        ``elapsed`` s ago, from where the team was then)."""
+        xy = np.array([x[reference.ix], x[reference.iy]])
+        self.reference, self.since = reference, self.k
+        self.references.append(reference)
+        self.taken_at.append(self.k * self.h)
+        self.tau = reference.nearest_time(xy, 0.0, elapsed + self.h, self.h / 2)
 
     def summary(self) -> dict[str, Any]:
         """For the result's meta: the settings, every reference taken and every replan asked."""
         m = self.ctx.system.m
-        taken = [0.0] + [e["t_ready"] for e in self.events if e.get("taken")]
         return {
             "settings": asdict(self.settings),
             "references": [
                 {"t_taken": t, "h": r.h, "object_pose": r.X[:, :m].tolist(), **r.info}
-                for t, r in zip(taken, self.references, strict=True)
+                for t, r in zip(self.taken_at, self.references, strict=True)
             ],
             "replans": list(self.events),
         }
@@ -734,4 +783,4 @@ class Guide:
         if self._job is not None:
             self._job[0].cancel()
             self._job = None
-            self._ready_after = None
+            self._inbox = []
