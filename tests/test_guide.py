@@ -317,3 +317,11 @@ def test_a_paced_replan_is_taken_no_earlier_than_its_planning_took(paper1, refer
         waited = event[f"t_{key}"] - event["t_asked"]
         assert event[f"wall_{key}"] <= waited + 1e-9 < event[f"wall_{key}"] + 2 * guide.h
     assert guide.taken_at == [0.0, event["t_kinematic"], event["t_optimised"]]
+
+
+def test_a_goal_the_controller_cannot_settle_at_is_refused_with_the_row_named():
+    # backoff 0.2 asks every clearance to keep h >= 0.2; the agents stand at h = 0.17 at the goal
+    sc = coopmpc.load_scenario("paper-1").with_changes({"controller.backoff": 0.2, "controller.guide": {}})
+    problem = coopmpc.build(sc)
+    with pytest.raises(NoPathError, match=r"the goal is not inside .*clearance agent1 / agent2 is 0\.17"):
+        plan_path(GuideContext.of(problem, problem.guide), problem.x0)

@@ -200,7 +200,11 @@ class FreeSpace:
         self.env = obstacle_env(centers, s.obstacle_shape)
         lo, hi = self.cs.tightened(s.limits.backoff)
         margin = guide_margin(ctx, self.cs, self.env, ends)
-        self.lower, self.upper = lo + margin, hi - margin
+        # the team is where it is: a row the start already has beyond its tightened bound may stay so
+        # (to within rounding: a rigid formation keeps such a row constant along the way)
+        g0 = self.cs(ends[0], self.env)
+        self.lower, self.upper = np.minimum(lo + margin, g0 - 1e-6), np.maximum(hi - margin, g0 + 1e-6)
+        self.tightened = (lo, hi)  # the controller's own bounds
         pairs = collision_pairs(ctx.system.n_agents, len(ctx.obstacle_names))
         self.blocker = [ctx.obstacle_names[pair[3]] if pair[3] is not None else None for pair in pairs] + [
             None
@@ -331,6 +335,17 @@ def plan_path(ctx: GuideContext, x_start: np.ndarray, centers: np.ndarray | None
     centers = ctx.situation.obstacle_center if centers is None else centers
     x_rest = system.state(x_start[: system.m], np.zeros(system.m), x_start[2 * system.m :])
     space = FreeSpace(ctx, placement, centers, [x_rest, ctx.x_goal])
+    g = space.cs(ctx.x_goal, space.env)
+    lo, hi = space.tightened
+    outside = np.nonzero((g < lo) | (g > hi))[0]
+    if len(outside):  # the regulation at the end could not settle there either
+        bound = np.where(g < lo, lo, hi)
+        rows = ", ".join(f"{space.cs.names[k]} is {g[k]:.3g}, its bound {bound[k]:.3g}" for k in outside[:3])
+        raise NoPathError(
+            f"the goal is not inside the bounds the controller keeps (tightened by backoff "
+            f"{ctx.situation.limits.backoff:g}): {rows}; the controller cannot settle there. Move the goal "
+            "(or what it is near); the run was not started"
+        )
     t0 = time.perf_counter()
     vertices = _search(space, start, goal, settings, settings.time_limit)
     elapsed = time.perf_counter() - t0
