@@ -75,3 +75,19 @@ def test_the_cluttered_example_plans_its_way_round(tmp_path):
     off_line = np.abs((path - start) @ np.array([-d[1], d[0]]))
     assert off_line.max() > 1.0
     assert np.all(np.diff(result.reference_time) >= 0) and result.reference_time[-1] > 2.0
+
+
+def test_the_moving_obstacle_example_replans_in_the_loop(tmp_path):
+    """examples/moving-obstacle.yaml: the rover meets the reference, a replan is asked from the
+    loop, and its kinematic reference is taken while the loop runs on (paced as in real time)."""
+    import coopmpc
+
+    sc = coopmpc.load_scenario(str(EXAMPLES / "moving-obstacle.yaml"))
+    result = coopmpc.simulate(sc, solver="rti", duration=12.0, out_dir=tmp_path / "run")
+    assert result.complete
+    replans = result.meta["guide"]["replans"]
+    assert replans and replans[0]["reason"].startswith("rover moved onto the reference")
+    first = replans[0]
+    assert first["taken"] and first["t_kinematic"] - first["t_asked"] >= first["wall_kinematic"]
+    taken = [r["t_taken"] for r in result.meta["guide"]["references"]]
+    assert taken[0] == 0.0 and taken[1] == first["t_kinematic"]
