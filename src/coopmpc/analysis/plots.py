@@ -268,23 +268,33 @@ def plot_estimates(result: Result, path: str | Path, title_run: str = "") -> Pat
 
 
 def _draw_guide(ax, guide: dict | None, S: np.ndarray, dims: tuple[int, int], view: str) -> None:
-    """A guided run's planned paths (top view) and references (object positions every interval)."""
+    """A guided run's planned paths (top view) and references (object positions every interval),
+    one colour per path; a replan's kinematic and optimised references share theirs."""
     if not guide:
         return
+    colors = ["tab:purple", "tab:pink", "tab:brown", "tab:olive", "tab:cyan"]
+    previous, c = None, -1
     for j, ref in enumerate(guide["references"]):
-        when = "" if j == 0 else f" (replan at {ref['t_taken']:.1f} s)"
-        if view == "top":
-            xy = np.asarray(ref["path"])
-            ax.plot(xy[:, 0], xy[:, 1], color="tab:purple", ls=":", lw=1.5, label=f"planned path{when}")
+        when = "" if j == 0 else f" (replan, from {ref['t_taken']:.1f} s)"
+        xy = np.asarray(ref["path"])
+        if previous is None or not np.array_equal(xy, previous):
+            c += 1
+            if view == "top":
+                ax.plot(
+                    xy[:, 0],
+                    xy[:, 1],
+                    color=colors[c % len(colors)],
+                    ls=":",
+                    lw=1.5,
+                    label=f"planned path{when}",
+                )
+        previous = xy
         p = (np.asarray(ref["object_pose"]) @ S)[:, :3]
+        kind = "" if ref["optimised"] else ", kinematic"
         ax.plot(
-            p[:, dims[0]],
-            p[:, dims[1]],
-            ".",
-            color="tab:purple",
-            ms=4,
-            label=f"reference, every {ref['h']:g} s{when}",
-        )
+            p[:, dims[0]], p[:, dims[1]], "." if ref["optimised"] else "x", color=colors[c % len(colors)],
+            ms=4, label=f"reference every {ref['h']:g} s{kind}{when}",
+        )  # fmt: skip
 
 
 def plot_paths(result: Result, path: str | Path, snapshots: int = 7, view: str = "top") -> Path:
