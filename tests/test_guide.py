@@ -226,6 +226,10 @@ def test_the_guided_closed_loop_stays_admissible_and_records_the_guide(tmp_path)
     # the team moved along the planned path: away from the straight line into the sphere
     start = loaded.object_pose[0, :2]
     assert np.linalg.norm(loaded.object_pose[-1, :2] - start) > 1.0
+    from coopmpc.analysis.plots import plot_result
+
+    assert (tmp_path / "plots" / "paths_top.png") in plot_result(loaded, tmp_path / "plots")
+    assert "guide" in coopmpc.analysis.metrics.format_metrics(m)
 
 
 def test_the_guide_needs_a_parametric_ocp_and_the_plane():
