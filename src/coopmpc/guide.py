@@ -11,15 +11,18 @@ guide supplies the missing global view in three steps:
    the joints by the coupled inverse kinematics), and a position is free when every state
    constraint of the OCP holds there at rest (the exact ellipsoid test of every collision
    pair, grown by ``inflation``, the joint, singularity and Euler-angle bounds).
-2. **Reference** (:func:`optimise_reference`): the path timed by a trapezoidal speed profile,
-   then a long-horizon OCP on the same model (the coarse interval ``interval``, every
-   constraint) solved by ``ipopt`` from the timed path: x_ref(t), u_ref(t).
+2. **Reference**: the path timed by a trapezoidal speed profile and placed
+   (:func:`kinematic_reference`), then a long-horizon OCP on the same model (the coarse
+   interval ``interval``, every constraint) solved by ``ipopt`` from it
+   (:func:`optimise_reference`): x_ref(t), u_ref(t). Both run in a :class:`PlanningJob`
+   (:func:`planned` waits for one).
 3. **Tracking** (:class:`Guide`): at every sample the OCP's cost tracks the reference over
    its horizon (:meth:`~coopmpc.ocp.OptimalControlProblem.set_reference`, parameters only),
    the reference's clock waits for the team when it lags, and past the reference's end the
    cost is the paper's regulation to the goal. When the team stops making progress, leaves
    the reference or an obstacle moves onto it, a new guide is planned from the current state
-   in a background process while the loop goes on, and taken when ready.
+   in a background process while the loop goes on, and taken when ready (its kinematic
+   reference first, then the optimised one).
 
 When no path is found (:class:`NoPathError`), the error names the obstacles that block the
 way, found by planning again without each of them.
@@ -553,13 +556,6 @@ def optimise_reference(
     return replace(kinematic, X=X, U=U, info=info)
 
 
-def plan_reference(ctx: GuideContext, x_start: np.ndarray, centers: np.ndarray | None = None) -> Reference:
-    """Path and reference from a state (raises :class:`NoPathError`)."""
-    kinematic = kinematic_reference(ctx, plan_path(ctx, x_start, centers), x_start)
-    return optimise_reference(ctx, kinematic, x_start, centers)
-
-
-# ---------------------------------------------------------------------------- tracking it
 def _planning_child(conn, ctx: GuideContext, x: np.ndarray, centers: np.ndarray | None) -> None:
     """In a forked process: plan and send the reference (or why not) back, then leave at once."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
@@ -577,7 +573,8 @@ def _planning_child(conn, ctx: GuideContext, x: np.ndarray, centers: np.ndarray 
 
 
 class PlanningJob:
-    """:func:`plan_reference` in a forked process, which sends two answers: the kinematic
+    """Path and reference from a state (:func:`plan_path`, :func:`kinematic_reference`,
+    :func:`optimise_reference`) in a forked process, which sends two answers: the kinematic
     reference as soon as the path is found, then the optimised one. The loop goes on while it
     runs, and every query starts from OMPL's state as it was before any planning in this
     process, seeded by ``settings.seed``: a path depends on its query alone, not on the
