@@ -11,7 +11,7 @@ from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 from coopmpc.build import Problem, build  # noqa: E402
-from coopmpc.progress import progress_printer  # noqa: E402
+from coopmpc.progress import log_to_stderr, progress_printer  # noqa: E402
 from coopmpc.result import Result, load_result  # noqa: E402
 from coopmpc.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario  # noqa: E402
 from coopmpc.simulation import Progress, run_closed_loop  # noqa: E402
@@ -50,6 +50,7 @@ __all__ = [
     "builtin_scenarios",
     "load_result",
     "load_scenario",
+    "log_to_stderr",
     "progress_printer",
     "simulate",
 ]

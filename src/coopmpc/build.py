@@ -11,6 +11,8 @@ of the obstacles and inside the bounds). No module below this one reads the scen
 
 from __future__ import annotations
 
+import logging
+import time
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -37,6 +39,8 @@ from coopmpc.solvers import SolverOptionsError, validate_options
 from coopmpc.system import Agent, Grasp, System
 
 GRASP_TOLERANCE = 1e-4
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -236,6 +240,8 @@ def _joints(scenario: Scenario, system: System, limits: Limits) -> tuple[np.ndar
 def build(scenario: Scenario) -> Problem:
     """Build the problem a scenario describes; :class:`ScenarioError` names what is wrong."""
     ctrl = scenario.controller
+    start = time.perf_counter()
+    log.info("building %s: the model of %d agents and the object", scenario.name, len(scenario.agents))
     try:
         validate_options(ctrl.solver, ctrl.solver_options)
     except SolverOptionsError as e:
@@ -306,6 +312,15 @@ def build(scenario: Scenario) -> Problem:
     )
     check_physics(problem)
     interrupts.check()  # a signal CasADi swallowed in its symbolic work stops the build here
+    log.info(
+        "built %s in %.1f s: state %d, input %d, %d obstacles, %d state constraint rows",
+        scenario.name,
+        time.perf_counter() - start,
+        system.nx,
+        system.nu,
+        len(obstacles),
+        len(problem.state_set.names),
+    )
     return problem
 
 

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import signal
 import sys
 from pathlib import Path
 
 from coopmpc import __version__
+
+log = logging.getLogger("coopmpc.cli")
 
 
 def _pairs(pairs: list[str], flag: str, example: str) -> dict:
@@ -68,12 +71,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     validate_options(solver, {**own, **options})
     out = Path(args.out or Path("runs") / scenario.name)
     _check_writable(out)
-    problem = build(scenario)
     print(
         f"coopmpc {__version__}: running {scenario.name} with {args.solver or scenario.controller.solver}"
         f" for {args.duration or scenario.controller.duration} s; results in {out}/",
         file=sys.stderr,
     )
+    problem = build(scenario)
     result = simulate(
         problem,
         solver=args.solver,
@@ -91,6 +94,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return 128 + getattr(signal, stopped)
     metrics = _write_metrics(result, out)
     if not args.no_plots:
+        log.info("drawing the plots into %s", out)
         plot_result(result, out)
     print(format_metrics(metrics))
     print(f"result: {out / 'result.npz'}" + ("" if args.no_plots else f"; plots: {out}/*.png"))
@@ -102,6 +106,7 @@ def _write_metrics(result, out: Path):
     from coopmpc.analysis.metrics import compute_metrics
     from coopmpc.files import write_text_atomic
 
+    log.info("auditing every constraint at the %d recorded points", len(result.t))
     metrics = compute_metrics(result)
     write_text_atomic(out / "metrics.json", json.dumps(metrics.as_dict(), indent=2))
     return metrics
@@ -165,6 +170,40 @@ def _cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from coopmpc.campaign import format_summary, load_sweep, run_campaign
+    from coopmpc.interrupts import Interrupted
+
+    spec, spec_dir = load_sweep(args.spec)
+    out = Path(args.out or Path("runs") / Path(args.spec).stem)
+    _check_writable(out)
+    print(
+        f"coopmpc {__version__}: campaign {args.spec}, {spec.size} cases of {spec.scenario}; "
+        f"results in {out}/",
+        file=sys.stderr,
+    )
+    try:
+        summary = run_campaign(
+            spec,
+            spec_dir,
+            out,
+            scheduler=args.scheduler,
+            workers=args.workers,
+            keep=True if args.keep == "runs" else None,
+            progress=not args.quiet,
+        )
+    except Interrupted as e:
+        print(
+            f"\n{e.name}: stopped; the finished cases are kept in {out}/ (campaign.parquet); run the "
+            "same command again to run the rest",
+            file=sys.stderr,
+        )
+        return e.exit_code
+    print(format_summary(summary))
+    print(f"table: {out / 'campaign.parquet'}; summary: {out / 'summary.txt'}; plot: {out / 'outcome.png'}")
+    return 0 if summary["finished"] == summary["cases"] else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``coopmpc`` command."""
     parser = argparse.ArgumentParser(prog="coopmpc", description="NMPC for cooperative manipulation.")
@@ -220,12 +259,28 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("check", help="validate a scenario file (and, with a guide, plan its way)")
     p.add_argument("file")
     p.set_defaults(func=_cmd_check)
+    p = sub.add_parser(
+        "sweep", help="run a campaign of closed loops (grid or Monte Carlo) on Dask (docs/studies.md)"
+    )
+    p.add_argument("spec", help="a sweep spec (YAML): base scenario, axes, draws, solver")
+    p.add_argument("--out", help="campaign folder (default runs/<spec name>); re-run to resume")
+    p.add_argument(
+        "--scheduler", metavar="ADDRESS", help="a running Dask scheduler (default: a local cluster)"
+    )
+    p.add_argument("--workers", type=int, help="local cluster: worker processes (default: one per core)")
+    p.add_argument("--keep", choices=["runs"], help="keep every case's run folder in OUT/runs/")
+    p.add_argument("--quiet", action="store_true", help="no progress messages")
+    p.set_defaults(func=_cmd_sweep)
     from coopmpc import bench
 
     p = sub.add_parser("bench", help="benchmark scenarios and solver back-ends (one table)")
     bench.add_arguments(p)
     p.set_defaults(func=bench.run_from_args)
     args = parser.parse_args(argv)
+    if not getattr(args, "quiet", False):
+        from coopmpc.progress import log_to_stderr
+
+        log_to_stderr()
     from coopmpc.interrupts import Interrupted, interruptible
     from coopmpc.scenario import ScenarioError
 

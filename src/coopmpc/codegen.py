@@ -64,12 +64,16 @@ Status reporting
 :func:`compile_function_info` returns a :class:`CompileResult` telling whether the call was a cache
 ``"hit"``, a fresh ``"compiled"`` library or a ``"fallback"`` to the original function, with the library
 path, the hash and the compile time.  :func:`compile_function` is the same call returning only the function.
-There is no module-level state.
+There is no module-level state. Every compile is logged on the ``coopmpc.codegen`` logger
+(INFO: the function, the size of its C source and the compiler before, the time after; DEBUG: a
+cache hit); each record carries ``coopmpc_compile`` (the status) and ``coopmpc_function`` (the
+name), so a caller can count compiles (a campaign checks that its cases compiled nothing).
 """
 
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import platform
 import shlex
@@ -113,6 +117,12 @@ _FALLBACK_COMPILERS: tuple[str, ...] = ("cc", "gcc")
 _LIB_SUFFIX = ".dll" if sys.platform == "win32" else ".so"
 
 CacheStatus = Literal["hit", "compiled", "fallback"]
+
+log = logging.getLogger(__name__)
+
+
+def _log(level: int, status: str, name: str, message: str, *args: object) -> None:
+    log.log(level, message, *args, extra={"coopmpc_compile": status, "coopmpc_function": name})
 
 
 class CompileWarning(UserWarning):
@@ -264,7 +274,9 @@ def _compile(
         damage = _damage(library)
         if damage is None:
             try:
-                return CompileResult(ca.external(name, str(library)), "hit", library, digest)
+                hit = CompileResult(ca.external(name, str(library)), "hit", library, digest)
+                _log(logging.DEBUG, "hit", name, "%s: compiled code from the cache (%s)", name, library.name)
+                return hit
             except RuntimeError:
                 damage = "it does not load"
         # rebuilt below (os.replace swaps it atomically; a concurrent reader keeps its mapping)
@@ -291,6 +303,16 @@ def _compile(
     try:
         folder.mkdir(parents=True, exist_ok=True)
         write_text_atomic(c_file, source)  # kept next to the library for inspection and debugging
+        _log(
+            logging.INFO,
+            "compiling",
+            name,
+            "compiling %s: %.1f MB of C with %s (once; then from the cache %s)",
+            name,
+            megabytes,
+            shlex.join(command),
+            folder,
+        )
         start = time.perf_counter()
         proc = subprocess.run(
             [*command, str(c_file), "-o", str(tmp_lib), *_LIBS], capture_output=True, text=True, check=False
@@ -321,6 +343,7 @@ def _compile(
     except RuntimeError as exc:
         _warn(f"cannot load compiled library {library} for CasADi function {name!r}: {exc}")
         return CompileResult(fn, "fallback", None, digest)
+    _log(logging.INFO, "compiled", name, "compiled %s in %.1f s", name, seconds)
     return CompileResult(compiled, "compiled", library, digest, seconds)
 
 

@@ -13,6 +13,7 @@ result of the steps done, marked incomplete.
 
 from __future__ import annotations
 
+import logging
 import sys
 import time
 import warnings
@@ -37,6 +38,8 @@ from coopmpc.system import System
 
 if TYPE_CHECKING:
     from coopmpc.build import Problem
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -432,6 +435,7 @@ def _run(
     reference = context = None
     if problem.guide is not None:  # no way found: NoPathError, before anything is built or run
         context = GuideContext.of(problem, problem.guide)
+        log.info("planning the guide's way to the goal (%s)", problem.guide.planner)
         reference = planned(context, problem.x0)
     ocp = problem.ocp()
     # the scenario's options are its own solver's; another back-end takes only those given here
@@ -479,6 +483,7 @@ def _run(
         "true_parameters": [] if estimator is None else plant.theta[estimator.index].tolist(),
         "build_time": time.perf_counter() - wall0,
     }
+    log.info("running %d samples of %g s (%g s simulated)", steps, h, duration)
     rec = _Recorder(problem, ocp, world, meta)
     rec.guide = guide
     x = problem.x0.copy()

@@ -377,3 +377,87 @@ def plot_paths(result: Result, path: str | Path, snapshots: int = 7, view: str =
     else:  # a wide, short view: the legend beside it, not over the paths or the title
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     return _save(fig, Path(path))
+
+
+#: Colours of a campaign's verdicts (``coopmpc.campaign.VERDICTS``).
+VERDICT_COLOURS = {
+    "reached": "tab:green",
+    "not reached": "tab:orange",
+    "invalid": "0.6",
+    "crashed": "tab:red",
+    "timeout": "tab:purple",
+    "lost": "black",
+}
+
+
+def _numeric(rows: list[dict], column: str) -> np.ndarray:
+    values = []
+    for r in rows:
+        v = r.get(column)
+        values.append(float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else np.nan)
+    return np.array(values)
+
+
+def plot_campaign(rows: list[dict], axes: list[str], path: str | Path, bins: int = 5) -> Path:
+    """``outcome.png`` of a campaign: each case over the first two swept values (coloured by
+    verdict), and per swept value the final position error of each case with the success
+    rate over ``bins`` quantile bins of that value."""
+    columns = [c for c in axes if np.isfinite(_numeric(rows, c)).any()]
+    columns = [c for c in columns if np.nanmax(_numeric(rows, c)) > np.nanmin(_numeric(rows, c))][:6]
+    panels = (1 if len(columns) >= 2 else 0) + len(columns) or 1
+    cols = min(panels, 3)
+    fig, grid = plt.subplots(
+        (panels + cols - 1) // cols,
+        cols,
+        figsize=(5.2 * cols, 4.2 * ((panels + cols - 1) // cols)),
+        squeeze=False,
+    )
+    cells = list(grid.flat)
+    verdicts = np.array([r["verdict"] for r in rows])
+    shown = [v for v in VERDICT_COLOURS if (verdicts == v).any()]
+    k = 0
+    if len(columns) >= 2:
+        ax = cells[0]
+        a, b = _numeric(rows, columns[0]), _numeric(rows, columns[1])
+        for v in shown:
+            sel = verdicts == v
+            ax.scatter(a[sel], b[sel], s=18, c=VERDICT_COLOURS[v], label=f"{v} ({sel.sum()})")
+        ax.set_xlabel(columns[0])
+        ax.set_ylabel(columns[1])
+        ax.set_title("every case, by verdict")
+        ax.legend(fontsize=8)
+        ax.grid(True, alpha=0.3)
+        k = 1
+    error = np.maximum(_numeric(rows, "final_position_error"), 1e-12)
+    reached = np.array([bool(r.get("reached")) for r in rows])
+    for column in columns:
+        ax = cells[k]
+        k += 1
+        value = _numeric(rows, column)
+        for v in shown:
+            sel = (verdicts == v) & np.isfinite(error)
+            ax.scatter(value[sel], error[sel], s=14, c=VERDICT_COLOURS[v], label=v)
+        ax.set_yscale("log")
+        ax.axhline(0.01, color="0.5", ls="--", lw=0.8)
+        ax.set_xlabel(column)
+        ax.set_ylabel("final position error [m] (dashed: 1 cm)")
+        ax.grid(True, alpha=0.3)
+        finite = np.isfinite(value)
+        if finite.sum() >= 2 * bins:
+            edges = np.unique(np.quantile(value[finite], np.linspace(0, 1, bins + 1)))
+            which = np.clip(np.searchsorted(edges, value[finite], side="right") - 1, 0, len(edges) - 2)
+            rate = [reached[finite][which == i].mean() for i in range(len(edges) - 1)]
+            twin = ax.twinx()
+            twin.step(edges, [*rate, rate[-1]], where="post", color="tab:blue", lw=1.5)
+            twin.set_ylim(-0.02, 1.02)
+            twin.set_ylabel("success rate per bin", color="tab:blue")
+        ax.set_title(f"final error and success over {column}", fontsize=10)
+    for ax in cells[k:]:
+        if not columns and ax is cells[0]:
+            counts = [(verdicts == v).sum() for v in shown]
+            ax.bar(shown, counts, color=[VERDICT_COLOURS[v] for v in shown])
+            ax.set_title("cases by verdict (no numeric swept value)")
+            continue
+        ax.axis("off")
+    fig.suptitle(f"campaign outcome: {reached.sum()} of {len(rows)} cases reached the goal")
+    return _save(fig, Path(path))

@@ -17,7 +17,9 @@ field's name) and again when the back-end is made.
 from __future__ import annotations
 
 import difflib
+import logging
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Protocol
@@ -26,6 +28,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from coopmpc.ocp import OptimalControlProblem
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -157,8 +161,19 @@ def make_backend(
     time_limit: float | None = None,
 ) -> Backend:
     """Build the named back-end for an OCP (its options validated first)."""
-    validate_options(name, options or {})
-    return BACKENDS[name](ocp, options or {}, time_limit)
+    checked = validate_options(name, options or {})
+    start = time.perf_counter()
+    log.info(
+        "setting up the %s solver: %d intervals, %s",
+        name,
+        ocp.config.intervals,
+        "compiling its functions to C (or loading them from the cache)"
+        if checked.compile
+        else "not compiled",
+    )
+    backend = BACKENDS[name](ocp, options or {}, time_limit)
+    log.info("the %s solver is ready (%.1f s)", name, time.perf_counter() - start)
+    return backend
 
 
 from coopmpc.solvers import nlp as _nlp  # noqa: E402,F401  (registers ipopt and fatrop)
