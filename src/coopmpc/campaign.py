@@ -291,7 +291,9 @@ def _counting() -> _CompileCounter:
 
 
 def _first_line(error: BaseException) -> str:
-    text = " ".join(str(error).split())
+    """An error's message on one line (its lines joined by '; '), at most 400 characters."""
+    lines = [" ".join(line.split()) for line in str(error).splitlines() if line.strip()]
+    text = "; ".join(lines).replace(":; ", ": ")
     return text[:400] + ("..." if len(text) > 400 else "")
 
 
@@ -628,7 +630,11 @@ def _client(scheduler: str | None, workers: int | None):
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
-        return Client(scheduler, timeout="30s"), None
+        client = Client(scheduler, timeout="30s")
+        if not client.scheduler_info()["workers"]:
+            log.info("waiting for a worker to join the scheduler at %s", scheduler)
+            client.wait_for_workers(1)
+        return client, None
     cluster = LocalCluster(
         n_workers=workers or os.cpu_count() or 1,
         threads_per_worker=1,
