@@ -87,3 +87,21 @@ def missing(what: str) -> None:
     if os.environ.get("CI", "").lower() not in ("", "0", "false"):
         pytest.fail(f"{what} (CI installs the test extras: pip install -e '.[test]')")
     pytest.skip(what)
+
+
+def assert_drawn_and_reported(result, folder) -> None:
+    """A run's link drawing ends at each end-effector at every recorded point; its animation
+    (GIF: it needs no ffmpeg) has the frames chosen; its report holds the animation."""
+    from PIL import Image
+
+    from coopmpc.analysis.animation import animate, frame_indices
+    from coopmpc.analysis.report import run_report
+
+    counts = result.meta["link_counts"]
+    ends = np.cumsum(counts) - 1
+    assert np.allclose(result.link_points[:, ends], result.ee_pose[:, :, :3], atol=1e-9)
+    gif = animate(result, folder / "animation.gif", fps=4, seconds=1.0)
+    with Image.open(gif) as image:
+        assert image.n_frames == len(frame_indices(result.t, 4, 1.0))
+    page = run_report(folder, animation="gif").read_text()
+    assert 'id="animation"' in page and "data:image/gif;base64," in page and result.meta["name"] in page

@@ -14,7 +14,15 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
-from helpers import Case, assert_skew, assert_spd, consistent_state, missing, time_derivative
+from helpers import (
+    Case,
+    assert_drawn_and_reported,
+    assert_skew,
+    assert_spd,
+    consistent_state,
+    missing,
+    time_derivative,
+)
 
 from coopmpc import simulate
 from coopmpc.analysis.metrics import compute_metrics
@@ -82,6 +90,7 @@ def test_short_closed_loop_keeps_every_constraint(scenario, tmp_path):
     assert m.u_bound_violations == 0
     assert m.fallbacks == 0
     assert m.max_grasp_residual < 1e-6
+    assert_drawn_and_reported(result, tmp_path)
 
 
 def test_theta_is_bounded_for_the_object_and_every_floating_base(scenario):

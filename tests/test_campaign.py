@@ -156,7 +156,9 @@ def test_a_local_campaign_compiles_once_records_every_case_and_resumes(tmp_path,
     assert compiled and len(compiled) == len(set(compiled))  # each function once, before the cases
     assert list(table["compiles"][:2]) == [0, 0] and all(table["cache_hits"][:2] >= len(compiled))
     assert summary["compiles_during_cases"] == 0
-    assert (out / "outcome.png").stat().st_size > 0 and "reached the goal" in (out / "summary.txt").read_text()
+    assert (out / "outcome.png").stat().st_size > 0 and "reached the goal" in (
+        out / "summary.txt"
+    ).read_text()
 
     again = run_campaign(spec, tmp_path, out, workers=2, progress=False)  # resumed: nothing left
     record = json.loads((out / "campaign.json").read_text())

@@ -1,4 +1,4 @@
-"""The ``coopmpc`` command: run, list, show, plot and check scenarios.
+"""The ``coopmpc`` command: run, list, show, plot, animate, report and check scenarios; sweep campaigns.
 
 Exit codes: 0 success; 1 the run finished but a constraint was violated, a
 fallback happened, or it did not converge (or it was incomplete), or the machine
@@ -170,6 +170,27 @@ def _cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_animate(args: argparse.Namespace) -> int:
+    from coopmpc.analysis.animation import animate, default_format
+    from coopmpc.result import load_result
+
+    result = load_result(args.dir)
+    folder = Path(args.dir) if Path(args.dir).is_dir() else Path(args.dir).parent
+    fmt = args.format or default_format()
+    out = Path(args.out or folder / f"animation_{args.view}.{fmt}")
+    log.info("animating %s (%s view) into %s", args.dir, args.view, out)
+    print(animate(result, out, view=args.view, fps=args.fps, seconds=args.seconds))
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from coopmpc.analysis.report import report
+
+    animation = None if args.animation == "none" else args.animation
+    print(report(args.dir, animation=animation, view=args.view))
+    return 0
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from coopmpc.campaign import format_summary, load_sweep, run_campaign
     from coopmpc.interrupts import Interrupted
@@ -256,6 +277,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("dir")
     p.add_argument("--out", help="folder for the PNG files (default: next to the result)")
     p.set_defaults(func=_cmd_plot)
+    p = sub.add_parser(
+        "animate", help="animate a run: the team, its bodies, the obstacles, a clock (MP4/GIF)"
+    )
+    p.add_argument("dir", help="a run folder (or its result.npz)")
+    p.add_argument(
+        "--format", choices=["mp4", "gif"], help="default: mp4 with ffmpeg (coopmpc[video]), else gif"
+    )
+    p.add_argument("--view", choices=["top", "3d"], default="top")
+    p.add_argument("--out", help="the file (default DIR/animation_<view>.<format>)")
+    p.add_argument("--fps", type=int, default=15, help="frames per second (default 15)")
+    p.add_argument("--seconds", type=float, default=15.0, help="the video's length at most (default 15 s)")
+    p.set_defaults(func=_cmd_animate)
+    p = sub.add_parser(
+        "report", help="write DIR/report.html for a run or a campaign (one self-contained page)"
+    )
+    p.add_argument("dir", help="a run folder or a campaign folder")
+    p.add_argument("--animation", choices=["auto", "mp4", "gif", "none"], default="auto")
+    p.add_argument("--view", choices=["top", "3d"], default="top", help="the animation's view")
+    p.set_defaults(func=_cmd_report)
     p = sub.add_parser("check", help="validate a scenario file (and, with a guide, plan its way)")
     p.add_argument("file")
     p.set_defaults(func=_cmd_check)

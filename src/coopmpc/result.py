@@ -50,6 +50,7 @@ PER_POINT = (
     "det_JJt",
     "qdot",
     "grasp_residual",
+    "link_points",
 )
 PER_SAMPLE = (
     "u",
@@ -73,13 +74,14 @@ PER_SAMPLE = (
     "torque_upper",
 )
 ARRAYS = ("t", "t_sample", *PER_POINT, *PER_SAMPLE)
-#: Per-sample arrays that results of coopmpc 0.2 lack, with what they mean there.
+#: Arrays that earlier results lack, with what they mean there (of S samples, K points).
 ADDED = {
-    "softened": lambda S: np.zeros(S, bool),
-    "slack": lambda S: np.zeros(S),
-    "reference_time": lambda S: np.full(S, np.nan),
-    "estimate": lambda S: np.zeros((S, 0)),
-    "estimate_std": lambda S: np.zeros((S, 0)),
+    "softened": lambda S, K: np.zeros(S, bool),
+    "slack": lambda S, K: np.zeros(S),
+    "reference_time": lambda S, K: np.full(S, np.nan),
+    "estimate": lambda S, K: np.zeros((S, 0)),
+    "estimate_std": lambda S, K: np.zeros((S, 0)),
+    "link_points": lambda S, K: np.zeros((K, 0, 3)),  # no link drawn
 }
 
 
@@ -133,8 +135,8 @@ def load_result(path: str | Path) -> Result:
             missing = [k for k in (*ARRAYS, "meta") if k not in data and k not in ADDED]
             if missing:
                 raise ResultError(f"{path} is not a coopmpc result: missing {missing}")
-            S = len(data["t_sample"])
-            arrays = {k: data[k] if k in data else ADDED[k](S) for k in ARRAYS}
+            S, K = len(data["t_sample"]), len(data["t"])
+            arrays = {k: data[k] if k in data else ADDED[k](S, K) for k in ARRAYS}
             meta = json.loads(str(data["meta"]))
     except ResultError:
         raise

@@ -300,9 +300,12 @@ class _Recorder:
             env = np.array([obstacle_env(c, P) for c, P in zip(obs_c, obs_P, strict=True)]).reshape(K, -1)
             g = np.array(cs.function.map(K)(X.T, env.T)).T
             det = np.array(sys_.manipulability.map(K)(X[:, 2 * m :].T)).T
+            n_p = sum(sys_.link_counts)
+            links = np.array(sys_.link_points.map(K)(X[:, 2 * m :].T)).reshape(n_p, K, 3).transpose(1, 0, 2)
             qdot = np.array(sys_.qdot.map(K)(X.T)).T
             residual = np.array(sys_.grasp_residual.map(K)(X.T)).T
         else:
+            links = np.zeros((0, sum(sys_.link_counts), 3))
             ee, centers, shapes = (
                 np.zeros((0, sys_.n_agents, 6)),
                 np.zeros((0, n_b, 3)),
@@ -324,6 +327,7 @@ class _Recorder:
             "object_velocity": X[:, m : 2 * m] @ sys_.S,
             "q": X[:, 2 * m :],
             "ee_pose": ee,
+            "link_points": links,
             "t_sample": np.array([s[0] for s in self.samples[:S]], float),
             "u": np.array([i.u for i in infos], float).reshape(-1, sys_.nu),
             "solve_time": np.array([i.solve_time for i in infos], float),
@@ -466,6 +470,7 @@ def _run(
         "task": list(system.task),
         "q_layout": {a.name: a.chain.joint_names for a in system.agents},
         "body_names": body_names,
+        "link_counts": system.link_counts,
         "body_kinds": ["agent"] * system.n_agents + ["object"],
         "obstacle_names": list(ocp.obstacle_names),
         "collision_pairs": [

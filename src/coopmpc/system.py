@@ -261,7 +261,7 @@ class System:
         Gs, G_dots, Ms, Cs, gs, qdots, p_Es, R_Es = [], [], [], [], [], [], [], []
         energy = 0
         M_eff, bias, Gt_u = 0, 0, 0
-        residuals, bodies_c, bodies_P, bodies_Q, manip = [], [], [], [], []
+        residuals, bodies_c, bodies_P, bodies_Q, manip, links = [], [], [], [], [], []
         for i, agent in enumerate(self.agents):
             qi = q[self.q_slices[i]]
             J, _, B, _, _, _, _, _, J_O, _, p_E, R_E = self.agent_terms[i](qi, ca.DM.zeros(agent.chain.nq))
@@ -287,6 +287,8 @@ class System:
             grasp = self.grasps[i]
             residuals.append(grasp_error(p_E, R_E, p_O, R_O, grasp))
             frames = forward_kinematics(agent.chain, qi)
+            names = list(frames)  # the base's own joints (its x, y, ... travel) are not links
+            links.append([frames[n].p for n in names[names.index("mount") if "mount" in names else 0 :]])
             fb = frames[agent.body.frame]
             c, P = ellipsoid_in_frame(fb.p, fb.R, agent.body.center, agent.body.shape)
             bodies_c.append(c)
@@ -344,6 +346,12 @@ class System:
         )
         self.body_expr = (bodies_c, bodies_Q)
         self.manipulability = ca.Function("manipulability", [q], [ca.vertcat(*manip)], ["q"], ["det_JJt"])
+        # every link frame's origin from the base's mount on, agent by agent in chain order, the
+        # end-effector last (for drawings)
+        self.link_points = ca.Function(
+            "link_points", [q], [ca.horzcat(*[p for agent in links for p in agent]).T], ["q"], ["points"]
+        )
+        self.link_counts = [len(agent) for agent in links]
         self._ik = []
         for i, agent in enumerate(self.agents):
             qi = ca.SX.sym("q", agent.chain.nq)

@@ -141,17 +141,27 @@ def first_failure(result: Result) -> str | None:
     return line
 
 
+def time_to_converge(
+    result: Result, p_err: np.ndarray | None = None, a_err: np.ndarray | None = None
+) -> float | None:
+    """When the object entered its goal's tolerance (1 cm, 0.01 rad) for good (None: it is
+    not inside at the end); the errors at each point when known (:func:`_pose_errors`)."""
+    if p_err is None or a_err is None:
+        p_err, a_err = _pose_errors(result)
+    inside = (p_err <= POSITION_TOL) & (a_err <= ANGLE_TOL)
+    if not len(inside) or not inside[-1]:
+        return None
+    outside = np.nonzero(~inside)[0]
+    return float(result.t[outside[-1] + 1]) if len(outside) else float(result.t[0])
+
+
 def compute_metrics(result: Result) -> Metrics:
     """Audit a result: errors, convergence, clearances, singularity margins, bounds, solver."""
     meta = result.meta
     K = len(result.t)
     p_err, a_err = _pose_errors(result)
-    inside = (p_err <= POSITION_TOL) & (a_err <= ANGLE_TOL)
-    converged = bool(result.complete and K and inside[-1])
-    t_conv = None
-    if K and inside[-1]:
-        outside = np.nonzero(~inside)[0]
-        t_conv = float(result.t[outside[-1] + 1]) if len(outside) else float(result.t[0])
+    t_conv = time_to_converge(result, p_err, a_err)
+    converged = bool(result.complete and t_conv is not None)
     names, kinds = meta["constraint_names"], meta["constraint_kinds"]
     G, lower, upper = result.constraint, result.constraint_lower, result.constraint_upper
     bad = (G < lower) | (G > upper)
@@ -254,8 +264,8 @@ def _mass_estimate_errors(result: Result) -> dict[str, float]:
     }
 
 
-def format_metrics(m: Metrics) -> str:
-    """A plain-text table of the metrics."""
+def metrics_rows(m: Metrics) -> list[tuple[str, str]]:
+    """The metrics as (name, value) rows, the verdict last (the text table, the report)."""
     rows = [
         ("run", "complete" if m.complete else f"INCOMPLETE ({m.status})"),
         ("final position error", f"{m.final_position_error:.4g} m"),
@@ -303,5 +313,11 @@ def format_metrics(m: Metrics) -> str:
     if m.first_failure:
         rows.insert(-1, ("first failure", m.first_failure))
     rows[-1:-1] = [("note", note) for note in m.notes if not note.startswith("run incomplete")]
+    return rows
+
+
+def format_metrics(m: Metrics) -> str:
+    """A plain-text table of the metrics."""
+    rows = metrics_rows(m)
     width = max(len(r[0]) for r in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
