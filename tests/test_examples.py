@@ -91,3 +91,19 @@ def test_the_moving_obstacle_example_replans_in_the_loop(tmp_path):
     assert first["taken"] and first["t_kinematic"] - first["t_asked"] >= first["wall_kinematic"]
     taken = [r["t_taken"] for r in result.meta["guide"]["references"]]
     assert taken[0] == 0.0 and taken[1] == first["t_kinematic"]
+
+
+def test_every_example_sweep_loads_and_its_cases_are_scenarios():
+    from coopmpc.campaign import base_data, case_data, load_sweep, sweep_cases
+    from coopmpc.scenario import parse_scenario
+
+    files = sorted((EXAMPLES / "sweeps").glob("*.yaml"))
+    assert len(files) >= 3
+    for path in files:
+        spec, folder = load_sweep(path)
+        base = base_data(spec, folder)
+        cases = list(sweep_cases(spec))
+        assert len(cases) == spec.size
+        for case in cases[:: max(1, len(cases) // 5)]:
+            scenario = parse_scenario(case_data(base, case), f"{path.name} case {case.id}")
+            assert scenario.name == base["name"]
