@@ -153,7 +153,8 @@ def test_a_local_campaign_compiles_once_records_every_case_and_resumes(tmp_path,
     assert np.all((table["plant.object.mass"] >= 0.32) & (table["plant.object.mass"] <= 0.48))
     record = json.loads((out / "campaign.json").read_text())
     compiled = record["sessions"][0]["warm_up"][0]["compiled"]
-    assert compiled and len(compiled) == len(set(compiled))  # each function once, before the cases
+    assert len(compiled) == len(set(compiled))  # each function once, before the cases:
+    assert {"coopmpc_lin", "coopmpc_res", "nlp_jac_g"} <= set(compiled)  # rti's and its rescue's
     assert list(table["compiles"][:2]) == [0, 0] and all(table["cache_hits"][:2] >= len(compiled))
     assert summary["compiles_during_cases"] == 0
     assert (out / "outcome.png").stat().st_size > 0 and "reached the goal" in (

@@ -11,6 +11,7 @@ from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 from coopmpc.build import Problem, build  # noqa: E402
+from coopmpc.campaign import load_campaign  # noqa: E402  (pandas is imported when it is called)
 from coopmpc.progress import log_to_stderr, progress_printer  # noqa: E402
 from coopmpc.result import Result, load_result  # noqa: E402
 from coopmpc.scenario import Scenario, ScenarioError, builtin_scenarios, load_scenario  # noqa: E402
@@ -48,6 +49,7 @@ __all__ = [
     "ScenarioError",
     "build",
     "builtin_scenarios",
+    "load_campaign",
     "load_result",
     "load_scenario",
     "log_to_stderr",

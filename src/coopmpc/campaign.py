@@ -24,6 +24,7 @@ re-running the same command runs only the cases missing), ``campaign.parquet`` (
 
 from __future__ import annotations
 
+import importlib.metadata
 import itertools
 import json
 import logging
@@ -415,7 +416,7 @@ def warm_up(items: list[tuple[Case, dict[str, Any]]], spec: SweepSpec) -> list[d
     """Build the solver of each distinct team structure among the cases once, here, so that
     its code is compiled into the cache before any worker needs it; what each compiled."""
     from coopmpc import build
-    from coopmpc.solvers import make_backend
+    from coopmpc.solvers import make_backend, prebuild
 
     groups: dict[str, list[tuple[Case, dict]]] = {}
     for case, data in items:
@@ -441,7 +442,7 @@ def warm_up(items: list[tuple[Case, dict[str, Any]]], spec: SweepSpec) -> list[d
                     **(problem.solver_options if solver == problem.solver else {}),
                     **spec.solver_options,
                 }
-                make_backend(solver, problem.ocp(), options, problem.time_limit)
+                prebuild(make_backend(solver, problem.ocp(), options, problem.time_limit))
             finally:
                 logging.getLogger("coopmpc.codegen").removeHandler(counter)
             done.append(
@@ -593,28 +594,28 @@ def format_summary(s: dict[str, Any]) -> str:
 class _ProgressLine:
     """``[#####-----] 57/200 done  running 2  failed 3  reached 52/57 (91 %)  2.1 cases/min``."""
 
-    def __init__(self, total: int, already: int, stream=None) -> None:
-        self.total, self.already = total, already
+    def __init__(self, total: int, before: list[str], stream=None) -> None:
+        self.total = total
         self.stream = stream or sys.stderr
         self.start = time.perf_counter()
-        self.counts: Counter = Counter()
+        self.counts: Counter = Counter(before)  # the verdicts of the cases finished before
+        self.ran = 0
 
     def update(self, row: dict[str, Any] | None, running: int) -> None:
         if row is not None:
             self.counts[row["verdict"]] += 1
-        ran = sum(self.counts.values())
-        done = self.already + ran
+            self.ran += 1
+        done = sum(self.counts.values())
         reached = self.counts["reached"]
-        failed = ran - reached
         minutes = (time.perf_counter() - self.start) / 60
-        rate = ran / minutes if minutes > 0 else 0.0
+        rate = self.ran / minutes if minutes > 0 else 0.0  # of this session
         left = (self.total - done) / rate if rate > 0 else float("nan")
         eta = "" if left != left else f"  ~{left:.0f} min left" if left >= 1 else f"  ~{60 * left:.0f} s left"
         bar = "#" * int(30 * done / max(self.total, 1))
         line = (
-            f"[{bar:-<30}] {done}/{self.total} done  running {running}  failed {failed}  "
-            f"reached {reached}/{ran}"
-            + (f" ({100 * reached / ran:.0f} %)" if ran else "")
+            f"[{bar:-<30}] {done}/{self.total} done  running {running}  failed {done - reached}  "
+            f"reached {reached}/{done}"
+            + (f" ({100 * reached / done:.0f} %)" if done else "")
             + f"  {rate:.1f} cases/min{eta}"
         )
         if self.stream.isatty():
@@ -634,6 +635,17 @@ def _client(scheduler: str | None, workers: int | None):
         if not client.scheduler_info()["workers"]:
             log.info("waiting for a worker to join the scheduler at %s", scheduler)
             client.wait_for_workers(1)
+        try:  # by a stdlib function: pickled by name, it runs on a worker without coopmpc too
+            versions = client.run(importlib.metadata.version, "coopmpc")
+        except importlib.metadata.PackageNotFoundError:
+            client.close()
+            raise ValueError(
+                f"the workers of the scheduler at {scheduler} cannot import coopmpc: install it "
+                "(the same version, with the campaign extra) in every worker's environment"
+            ) from None
+        other = {w: v for w, v in versions.items() if v != __version__}
+        if other:
+            log.warning("workers with another coopmpc than %s: %s", __version__, other)
         return client, None
     cluster = LocalCluster(
         n_workers=workers or os.cpu_count() or 1,
@@ -700,7 +712,8 @@ def run_campaign(
                     client.submit(execute_case, task, spec.case_time_limit, key=f"case-{case.id}", pure=False)
                 )
             ids = {f.key: c.id for f, (c, _) in zip(futures, pending, strict=True)}
-            bar = _ProgressLine(len(items), len(finished)) if progress else None
+            before = [r["verdict"] for r in campaign.rows()]
+            bar = _ProgressLine(len(items), before) if progress else None
             for future in as_completed(futures):
                 try:
                     row = future.result()

@@ -171,6 +171,12 @@ def contact_function_maximum(
     return contact_function(d, Q_a, Q_b, lam), lam
 
 
+#: :func:`ellipsoid_signed_distance` stops an ascent when, over ``STALL_CHECK`` iterations, no
+#: problem of the batch gained more than ``STALL_GAIN`` m (its iterates are then fixed to round-off).
+STALL_CHECK = 25
+STALL_GAIN = 1e-14
+
+
 def ellipsoid_signed_distance(
     c_a: np.ndarray,
     P_a: np.ndarray,
@@ -186,7 +192,8 @@ def ellipsoid_signed_distance(
     for overlapping bodies it is minus the penetration depth (the shortest
     translation that separates them). Solved by projected gradient ascent on the
     unit sphere from the centre-to-centre direction and its three axis-aligned
-    alternatives, keeping the best. The step is adapted per problem (grown after an
+    alternatives, keeping the best, each for ``iterations`` steps at most (fewer when the
+    whole batch stalls, see :data:`STALL_CHECK`). The step is adapted per problem (grown after an
     ascent step, halved and the step rejected otherwise): a fixed step oscillates
     without converging for elongated ellipsoids, whose support function is sharply
     curved near their thin directions.
@@ -221,7 +228,12 @@ def ellipsoid_signed_distance(
         u = np.array(u, dtype=float)
         t = np.array(step, dtype=float)
         val, g = value_grad(u)
-        for _ in range(iterations):
+        earlier = val.copy()
+        for k in range(1, iterations + 1):
+            if k % STALL_CHECK == 0:  # the ascent is monotone: stop when no problem gains any more
+                if np.all(val - earlier <= STALL_GAIN):
+                    break
+                earlier = val.copy()
             g_t = g - np.einsum("...i,...i->...", g, u)[..., None] * u
             u_new = u + t[..., None] * g_t
             u_new /= np.linalg.norm(u_new, axis=-1, keepdims=True)

@@ -106,6 +106,14 @@ class Backend(Protocol):
         ...
 
 
+def prebuild(backend: Backend) -> None:
+    """Build (and compile) now whatever the back-end would build at the first sample needing
+    it (its optional ``prebuild()``, e.g. ``rti``'s IPOPT rescue): before a campaign's cases."""
+    build_rest = getattr(backend, "prebuild", None)
+    if build_rest is not None:
+        build_rest()
+
+
 BACKENDS: dict[str, type[Backend]] = {}
 
 

@@ -507,6 +507,20 @@ class RtiBackend(_SqpBase):
         self.last_feedback_time = float("nan")
         self.last_preparation_time = float("nan")
 
+    def prebuild(self) -> Backend | None:
+        """Build now what is otherwise built at the first sample that needs it: the IPOPT rescue
+        (compiled if this back-end is), so that a campaign compiles it before its cases start.
+        Returns it (None with ``rescue: sqp``)."""
+        if self.options["rescue"] != "ipopt":
+            return None
+        if self._rescue is None:
+            from coopmpc.solvers import make_backend  # registered before this module
+
+            self._rescue = make_backend(
+                "ipopt", self.ocp, {"compile": self.options["compile"]}, self.time_limit
+            )
+        return self._rescue
+
     def softened(self, x0: np.ndarray, w_guess: np.ndarray, start: float, prep: float) -> Solution:
         """The sample's linearised hard problem is infeasible, or its step leaves the model's
         constraints violated beyond ``violation_tol``: the softened OCP solved to convergence
@@ -521,13 +535,7 @@ class RtiBackend(_SqpBase):
         arrived with none). ``rescue: sqp``: the elastic SQP of :meth:`converge` within
         ``softened_max_iter`` iterations. Either way a sample the rescue cannot solve brakes."""
         if self.options["rescue"] == "ipopt":
-            if self._rescue is None:
-                from coopmpc.solvers import make_backend  # registered before this module
-
-                self._rescue = make_backend(
-                    "ipopt", self.ocp, {"compile": self.options["compile"]}, self.time_limit
-                )
-            sol = self._rescue.solve(x0, np.array(w_guess, float), None)
+            sol = self.prebuild().solve(x0, np.array(w_guess, float), None)
             sol.solve_time = time.perf_counter() - start
         else:
             sol = self.converge(x0, np.array(w_guess, float), start, self.options["softened_max_iter"])
