@@ -323,20 +323,14 @@ def run_case(case: dict[str, Any], watch: Callable[[], None] | None = None) -> d
     m = compute_metrics(result)
     if out:
         write_text_atomic(Path(out) / "metrics.json", json.dumps(m.as_dict(), indent=2))
-    if m.ok:
-        reason = ""
-    elif m.first_failure:
-        reason = m.first_failure
-    elif m.notes:
-        reason = "; ".join(m.notes)
-    else:
-        reason = (
-            f"did not converge: {m.final_position_error:.3g} m, {m.final_angle_error:.3g} rad from the goal"
-        )
+    # why it is not OK: the notes first (not there, incomplete), then the first failure
+    reason = "; ".join([*m.notes, *([m.first_failure] if m.first_failure else [])])
+    if not m.ok and not reason:
+        reason = f"not OK: {m.violation_points} violated points, {m.u_bound_violations} inputs beyond a bound"
     row.update(
         verdict="reached" if m.ok else "not reached",
         reached=m.ok,
-        reason=reason,
+        reason="" if m.ok else reason,
         final_position_error=m.final_position_error,
         final_angle_error=m.final_angle_error,
         time_to_converge=m.time_to_converge,
@@ -697,7 +691,8 @@ def run_campaign(
             client, cluster = _client(scheduler, workers)
             session["workers"] = len(client.scheduler_info()["workers"])
             session["scheduler"] = scheduler or "local"
-            log.info("running on %d Dask workers (%s)", session["workers"], session["scheduler"])
+            n = session["workers"]
+            log.info("running on %d Dask worker%s (%s)", n, "" if n == 1 else "s", session["scheduler"])
             futures = []
             for case, data in pending:
                 task = {

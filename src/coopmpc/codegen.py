@@ -307,9 +307,9 @@ def _compile(
             logging.INFO,
             "compiling",
             name,
-            "compiling %s: %.1f MB of C with %s (once; then from the cache %s)",
+            "compiling %s: %s of C with %s (once; then from the cache %s)",
             name,
-            megabytes,
+            f"{megabytes:.1f} MB" if megabytes >= 0.1 else f"{1e3 * megabytes:.0f} kB",
             shlex.join(command),
             folder,
         )

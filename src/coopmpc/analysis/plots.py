@@ -403,7 +403,12 @@ def plot_campaign(rows: list[dict], axes: list[str], path: str | Path, bins: int
     verdict), and per swept value the final position error of each case with the success
     rate over ``bins`` quantile bins of that value."""
     columns = [c for c in axes if np.isfinite(_numeric(rows, c)).any()]
-    columns = [c for c in columns if np.nanmax(_numeric(rows, c)) > np.nanmin(_numeric(rows, c))][:6]
+    columns = [c for c in columns if np.nanmax(_numeric(rows, c)) > np.nanmin(_numeric(rows, c))]
+    # one panel per distinct swept value: the entries of a radius drawn for all three axes alike once
+    columns = [
+        c for k, c in enumerate(columns)
+        if not any(np.array_equal(_numeric(rows, c), _numeric(rows, o), equal_nan=True) for o in columns[:k])
+    ][:6]  # fmt: skip
     panels = (1 if len(columns) >= 2 else 0) + len(columns) or 1
     cols = min(panels, 3)
     fig, grid = plt.subplots(
