@@ -36,6 +36,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import uuid
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -558,7 +559,7 @@ def summarise(rows: list[dict[str, Any]], total: int, axes: list[str]) -> dict[s
         "failure_kinds": dict(kinds.most_common()),
         "compiles_during_cases": sum(int(r.get("compiles") or 0) for r in ran),
         "violations_in_cases": sum(1 for r in ran if r.get("violations")),
-        "wall_time_median": float(np.median([r["wall_time"] for r in rows])) if rows else float("nan"),
+        "wall_time_median": float(np.nanmedian([r["wall_time"] for r in rows])) if rows else float("nan"),
         "axes": axes,
         "worst": [
             {k: r.get(k) for k in ("case", "verdict", "reason", "final_position_error")} for r in worst[:10]
@@ -694,6 +695,7 @@ def run_campaign(
             n = session["workers"]
             log.info("running on %d Dask worker%s (%s)", n, "" if n == 1 else "s", session["scheduler"])
             futures = []
+            session_key = uuid.uuid4().hex[:8]  # two campaigns on one scheduler never share a task
             for case, data in pending:
                 task = {
                     "id": case.id,
@@ -704,7 +706,13 @@ def run_campaign(
                     "out": str((out / "runs" / case.id).resolve()) if keep else None,
                 }
                 futures.append(
-                    client.submit(execute_case, task, spec.case_time_limit, key=f"case-{case.id}", pure=False)
+                    client.submit(
+                        execute_case,
+                        task,
+                        spec.case_time_limit,
+                        key=f"case-{case.id}-{session_key}",
+                        pure=False,
+                    )
                 )
             ids = {f.key: c.id for f, (c, _) in zip(futures, pending, strict=True)}
             before = [r["verdict"] for r in campaign.rows()]
