@@ -24,6 +24,7 @@ re-running the same command runs only the cases missing), ``campaign.parquet`` (
 
 from __future__ import annotations
 
+import importlib
 import importlib.metadata
 import itertools
 import json
@@ -514,6 +515,7 @@ class Campaign:
 
     def write_table(self) -> Path:
         """``campaign.parquet``: one row per finished case."""
+        _require("pyarrow", "writing a campaign table")
         import pandas as pd
 
         table = pd.DataFrame(self.rows())
@@ -524,8 +526,20 @@ class Campaign:
         return path
 
 
+def _require(module: str, what: str) -> None:
+    """The campaign extra's ``module`` is importable, else a ValueError saying how to get it."""
+    try:
+        importlib.import_module(module)
+    except ImportError:
+        raise ValueError(
+            f"{what} needs {module.split('.')[0]}, of the campaign extra: pip install 'coopmpc[campaign]'"
+        ) from None
+
+
 def load_campaign(folder: str | Path):
     """The table of a campaign folder (a pandas DataFrame, one row per finished case)."""
+    _require("pandas", "reading a campaign table")
+    _require("pyarrow", "reading a campaign table")
     import pandas as pd
 
     path = Path(folder) / "campaign.parquet"
@@ -666,6 +680,7 @@ def run_campaign(
     Writes the table and the summary even when stopped (Ctrl-C): re-running the same
     call runs only the cases not finished.
     """
+    _require("dask.distributed", "running a campaign")
     from dask.distributed import as_completed
 
     out = Path(out)
