@@ -204,9 +204,11 @@ def animate(
     )
     if fmt == "mp4":
         matplotlib.rcParams["animation.ffmpeg_path"] = ffmpeg_path()
-    anim = animation.FuncAnimation(fig, lambda j: draw(frames[j]), frames=len(frames), repeat=False)
-    try:
-        anim.save(str(path), writer=writer, dpi=dpi)
+    try:  # frame by frame into the writer: FuncAnimation would draw each frame twice
+        with writer.saving(fig, str(path), dpi):
+            for k in frames:
+                draw(int(k))
+                writer.grab_frame()
     finally:
         plt.close(fig)
     return path
