@@ -398,17 +398,19 @@ def _numeric(rows: list[dict], column: str) -> np.ndarray:
     return np.array(values)
 
 
+def swept_columns(rows: list[dict], axes: list[str]) -> list[str]:
+    """The drawn-value columns that vary between the cases, each distinct series once (a radius
+    drawn for all three semi-axes alike is one column, a constant entry none)."""
+    series = {c: [repr(r.get(c)) for r in rows] for c in axes}
+    varying = [c for c in axes if len(set(series[c])) > 1]
+    return [c for k, c in enumerate(varying) if all(series[c] != series[o] for o in varying[:k])]
+
+
 def plot_campaign(rows: list[dict], axes: list[str], path: str | Path, bins: int = 5) -> Path:
     """``outcome.png`` of a campaign: each case over the first two swept values (coloured by
     verdict), and per swept value the final position error of each case with the success
     rate over ``bins`` quantile bins of that value."""
-    columns = [c for c in axes if np.isfinite(_numeric(rows, c)).any()]
-    columns = [c for c in columns if np.nanmax(_numeric(rows, c)) > np.nanmin(_numeric(rows, c))]
-    # one panel per distinct swept value: the entries of a radius drawn for all three axes alike once
-    columns = [
-        c for k, c in enumerate(columns)
-        if not any(np.array_equal(_numeric(rows, c), _numeric(rows, o), equal_nan=True) for o in columns[:k])
-    ][:6]  # fmt: skip
+    columns = [c for c in swept_columns(rows, axes) if np.isfinite(_numeric(rows, c)).any()][:6]
     panels = (1 if len(columns) >= 2 else 0) + len(columns) or 1
     cols = min(panels, 3)
     fig, grid = plt.subplots(

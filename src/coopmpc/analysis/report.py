@@ -221,7 +221,9 @@ def campaign_report(folder: str | Path, worst: int = 5, animation: str | None = 
         run = folder / "runs" / row["case"]
         if (run / "result.npz").exists():
             linked[row["case"]] = run_report(run, animation).relative_to(folder)
-    axes = summary.get("axes", [])
+    from coopmpc.analysis.plots import swept_columns
+
+    axes = swept_columns(rows, summary.get("axes", []))
     header = ["case", *axes, *CASE_COLUMNS.values()]
     table = []
     for r in rows:
