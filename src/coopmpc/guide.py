@@ -145,7 +145,7 @@ class Placement:
         self.pose_goal, self.q_goal = ctx.x_goal[:m], ctx.x_goal[2 * m :]
         self.pose_start, self.q_start = ctx.pose_start, ctx.q_start
         self.start_xy = np.asarray(start_xy, float)
-        names = [f"{a.name}.{j}" for a in system.agents for j in a.chain.joint_names]
+        names = system.state_names[2 * m :]  # the joints, "agent.joint"
         self.shift = {axis: [k for k, n in enumerate(names) if n.endswith(f".base_{axis}")] for axis in "xy"}
 
     def progress(self, xy: np.ndarray) -> float:
@@ -464,7 +464,7 @@ def _timed(xy: np.ndarray, speed: float, accel: float, h: float, settle: float) 
 def _default_speed(ctx: GuideContext) -> float:
     """Half the slowest base speed bound (the x and y joints of the bases)."""
     system, limits = ctx.system, ctx.situation.limits
-    names = [f"{a.name}.{j}" for a in system.agents for j in a.chain.joint_names]
+    names = system.state_names[2 * system.m :]  # the joints, "agent.joint"
     rows = [k for k, n in enumerate(names) if n.endswith((".base_x", ".base_y"))]
     bounds = limits.qdot_max[rows] if rows else limits.qdot_max
     finite = bounds[np.isfinite(bounds)]
@@ -665,6 +665,10 @@ class Guide:
         self._inbox: list[tuple[float, str, Any]] = []  # answers come, not yet due (wall s, status, value)
         self.taken_at = [0.0]  # simulated time each reference was taken at
         self._planned_centers = ocp.situation.obstacle_center.copy()
+        pairs = collision_pairs(ctx.system.n_agents, len(ctx.obstacle_names))  # the first rows of X
+        self._obstacle_rows = [
+            (i, ctx.obstacle_names[z]) for i, (_, _, _, z) in enumerate(pairs) if z is not None
+        ]
 
     def update(self, x: np.ndarray) -> float:
         """Set the OCP's reference for the measured state x; returns the reference time tau."""
@@ -710,17 +714,13 @@ class Guide:
         if not moving or self.k % self.CHECK_EVERY:
             return None
         cs = self.ocp.current_state_set
-        collision = [
-            i for i, kind in enumerate(cs.kinds) if kind in COLLISION_KINDS and kind != "agent-agent"
-        ]
-        pairs = collision_pairs(self.ctx.system.n_agents, len(self.ctx.obstacle_names))
         ref = self.reference
         for dt in np.arange(0.0, self.AHEAD + 1e-9, ref.h):
             env = obstacle_env(s.obstacle_center + dt * s.obstacle_velocity, s.obstacle_shape)
             g = cs(ref.state(self.tau + dt), env)
-            hit = [i for i in collision if g[i] < cs.lower[i]]
+            hit = [i for i, _ in self._obstacle_rows if g[i] < cs.lower[i]]
             if hit:
-                name = self.ctx.obstacle_names[pairs[hit[0]][3]]
+                name = dict(self._obstacle_rows)[hit[0]]
                 return f"{name} moved onto the reference {dt:.1f} s ahead"
         return None
 
