@@ -32,7 +32,17 @@ from coopmpc.estimation import EstimatorSettings
 from coopmpc.guide import GuideSettings
 from coopmpc.object import Body, RigidObject
 from coopmpc.ocp import OcpConfig, OptimalControlProblem, Situation
-from coopmpc.robots import Chain, Joint, Link, UrdfError, base_joints, resolve_urdf, urdf_joints, urdf_links
+from coopmpc.robots import (
+    MOUNT,
+    Chain,
+    Joint,
+    Link,
+    UrdfError,
+    base_joints,
+    resolve_urdf,
+    urdf_joints,
+    urdf_links,
+)
 from coopmpc.scenario import AgentSpec, Scenario, ScenarioError, Vec3, spd_matrix
 from coopmpc.simulation import PlantModel
 from coopmpc.solvers import SolverOptionsError, validate_options
@@ -75,6 +85,12 @@ class Problem:
             self.system, self.config, self.situation, self.obstacle_names, self.state_set
         )
 
+    def options_for(self, solver: str, options: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The options a back-end gets: the scenario's own solver options when ``solver`` is the
+        scenario's solver (another back-end does not take them), then ``options`` over them."""
+        own = self.solver_options if solver == self.solver else {}
+        return {**own, **(options or {})}
+
     @cached_property
     def state_set(self) -> ConstraintSet:
         """The state constraints in the problem's situation (validation and audit)."""
@@ -108,7 +124,7 @@ def _agent(spec: AgentSpec, gravity: Vec3) -> tuple[Agent, str | None]:
         raise ScenarioError(f"agent '{spec.name}' base.mass is null: that needs a URDF arm (arm.urdf)")
     joints = base_joints(list(spec.base.dofs), base_link)
     joints.append(
-        Joint("mount", "fixed", Link("mount"), origin_xyz=spec.base.mount.xyz, origin_rpy=spec.base.mount.rpy)
+        Joint(MOUNT, "fixed", Link(MOUNT), origin_xyz=spec.base.mount.xyz, origin_rpy=spec.base.mount.rpy)
     )
     if urdf is None:
         for j in spec.arm.joints:

@@ -40,6 +40,7 @@ import time
 import uuid
 from collections import Counter
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -57,6 +58,7 @@ log = logging.getLogger(__name__)
 #: Verdicts of a case: reached the goal (1 cm, 0.01 rad) with nothing violated; ran and did
 #: not; refused before running; its process died; it passed its time limit; its workers kept dying.
 VERDICTS = ("reached", "not reached", "invalid", "crashed", "timeout", "lost")
+RAN = VERDICTS[:2]  # the verdicts of a closed loop that ran to its end
 
 #: Fields of a scenario that are numbers of the situation or of the plant only: cases
 #: differing only in these share the compiled code (:func:`structure_key`).
@@ -284,13 +286,19 @@ class _CompileCounter(logging.Handler):
             self.hits += 1
 
 
-def _counting() -> _CompileCounter:
+@contextmanager
+def _counting() -> Iterator[_CompileCounter]:
+    """Count the compiles and cache hits inside the block (the codegen logger as it was after)."""
     counter = _CompileCounter()
     logger = logging.getLogger("coopmpc.codegen")
+    level = logger.level
     logger.addHandler(counter)
-    if logger.getEffectiveLevel() > logging.DEBUG:
-        logger.setLevel(logging.DEBUG)
-    return counter
+    logger.setLevel(logging.DEBUG)
+    try:
+        yield counter
+    finally:
+        logger.removeHandler(counter)
+        logger.setLevel(level)
 
 
 def _first_line(error: BaseException) -> str:
@@ -306,22 +314,22 @@ def run_case(case: dict[str, Any], watch: Callable[[], None] | None = None) -> d
     from coopmpc import build, simulate
     from coopmpc.analysis.metrics import compute_metrics
 
-    counter = _counting()
     row: dict[str, Any] = {"case": case["id"], "verdict": "invalid", "reached": False, "reason": ""}
-    try:
-        problem = build(parse_scenario(case["scenario"], f"case {case['id']}"))
-    except (ScenarioError, ValueError) as e:  # a drawn obstacle on the start, a goal with no way
-        row["reason"] = _first_line(e)
-        return row
     out = case.get("out")
-    result = simulate(
-        problem,
-        solver=case.get("solver"),
-        duration=case.get("duration"),
-        out_dir=out,
-        progress=None if watch is None else (lambda _p: watch()),
-        solver_options=case.get("solver_options") or {},
-    )
+    with _counting() as counter:
+        try:
+            problem = build(parse_scenario(case["scenario"], f"case {case['id']}"))
+        except (ScenarioError, ValueError) as e:  # a drawn obstacle on the start, a goal with no way
+            row["reason"] = _first_line(e)
+            return row
+        result = simulate(
+            problem,
+            solver=case.get("solver"),
+            duration=case.get("duration"),
+            out_dir=out,
+            progress=None if watch is None else (lambda _p: watch()),
+            solver_options=case.get("solver_options") or {},
+        )
     m = compute_metrics(result)
     if out:
         write_text_atomic(Path(out) / "metrics.json", json.dumps(m.as_dict(), indent=2))
@@ -377,6 +385,7 @@ def execute_case(case: dict[str, Any], time_limit: float) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="coopmpc-case-") as tmp:
         case_file, row_file, err_file = (Path(tmp) / n for n in ("case.json", "row.json", "stderr.txt"))
         case_file.write_text(json.dumps(case))
+        timed_out = False
         with err_file.open("w") as err:
             env = {**os.environ, "PYTHONUNBUFFERED": "1"}
             proc = subprocess.Popen(
@@ -388,18 +397,17 @@ def execute_case(case: dict[str, Any], time_limit: float) -> dict[str, Any]:
             try:
                 proc.wait(timeout=time_limit)
             except subprocess.TimeoutExpired:
+                timed_out = True
                 proc.kill()
                 proc.wait()
         if row_file.exists():
             row = json.loads(row_file.read_text())
-        elif (
-            proc.returncode is not None and proc.returncode < 0 and time.perf_counter() - start >= time_limit
-        ):
+        elif timed_out:
             row = {"verdict": "timeout", "reason": f"not finished within case_time_limit = {time_limit:g} s"}
         else:
             tail = err_file.read_text().strip().splitlines()[-1:] or [""]
             code = proc.returncode
-            how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+            how = f"killed by signal {-code}" if code < 0 else f"exit code {code}"
             row = {"verdict": "crashed", "reason": f"its process ended ({how}) {tail[0][:300]}".strip()}
     row.setdefault("case", case["id"])
     row.setdefault("reached", False)
@@ -431,16 +439,10 @@ def warm_up(items: list[tuple[Case, dict[str, Any]]], spec: SweepSpec) -> list[d
                 case.id,
                 len(group),
             )
-            counter = _counting()
-            try:
-                solver = spec.solver or problem.solver
-                options = {
-                    **(problem.solver_options if solver == problem.solver else {}),
-                    **spec.solver_options,
-                }
+            solver = spec.solver or problem.solver
+            with _counting() as counter:
+                options = problem.options_for(solver, spec.solver_options)
                 prebuild(make_backend(solver, problem.ocp(), options, problem.time_limit))
-            finally:
-                logging.getLogger("coopmpc.codegen").removeHandler(counter)
             done.append(
                 {"case": case.id, "cases": len(group), "compiled": counter.compiled, "hits": counter.hits}
             )
@@ -548,6 +550,19 @@ def load_campaign(folder: str | Path):
     return pd.read_parquet(path)
 
 
+def worst_first(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows in the order a reader wants them: the failed before the reached; of the failed,
+    those that did not run (invalid, crashed, timeout, lost) first, then by final error."""
+    return sorted(
+        rows,
+        key=lambda r: (
+            bool(r.get("reached")),
+            r["verdict"] in RAN,
+            -float(r.get("final_position_error") or 0),
+        ),
+    )
+
+
 def summarise(rows: list[dict[str, Any]], total: int, axes: list[str]) -> dict[str, Any]:
     """The campaign's outcome: success rate with its 95 % interval, verdicts and failure
     kinds counted, compiles during cases, and the worst cases by final error."""
@@ -555,14 +570,8 @@ def summarise(rows: list[dict[str, Any]], total: int, axes: list[str]) -> dict[s
     reached = sum(bool(r.get("reached")) for r in rows)
     low, high = wilson_interval(reached, n)
     kinds = Counter(failure_kind(r["verdict"], r.get("reason", "")) for r in rows if not r.get("reached"))
-    ran = [r for r in rows if r["verdict"] in ("reached", "not reached")]
-    worst = sorted(
-        (r for r in rows if not r.get("reached")),
-        key=lambda r: (
-            r["verdict"] in ("reached", "not reached"),
-            -float(r.get("final_position_error") or 0),
-        ),
-    )
+    ran = [r for r in rows if r["verdict"] in RAN]
+    worst = [r for r in worst_first(rows) if not r.get("reached")]
     return {
         "cases": total,
         "finished": n,
@@ -729,17 +738,18 @@ def run_campaign(
                         pure=False,
                     )
                 )
-            ids = {f.key: c.id for f, (c, _) in zip(futures, pending, strict=True)}
+            case_of = {f.key: c for f, (c, _) in zip(futures, pending, strict=True)}
             before = [r["verdict"] for r in campaign.rows()]
             bar = _ProgressLine(len(items), before) if progress else None
             for future in as_completed(futures):
+                case = case_of[future.key]
                 try:
                     row = future.result()
                 except Exception as e:  # noqa: BLE001 - Dask gave up on it (its workers kept dying)
-                    row = {"case": ids[future.key], "verdict": "lost", "reached": False}
+                    row = {"case": case.id, "verdict": "lost", "reached": False}
                     row.update(reason=f"{type(e).__name__}: {_first_line(e)}", wall_time=float("nan"))
-                row["changes"] = json.dumps(dict(items[int(row["case"])][0].changes))
-                row.update(flat_values(items[int(row["case"])][0].changes))
+                row["changes"] = json.dumps(case.changes)
+                row.update(flat_values(case.changes))
                 campaign.save_row(row)
                 ran += 1
                 if bar is not None:

@@ -171,13 +171,13 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_animate(args: argparse.Namespace) -> int:
-    from coopmpc.analysis.animation import animate, default_format
+    from coopmpc.analysis.animation import animate, animation_path, default_format
     from coopmpc.result import load_result
 
     result = load_result(args.dir)
     folder = Path(args.dir) if Path(args.dir).is_dir() else Path(args.dir).parent
     fmt = args.format or default_format()
-    out = Path(args.out or folder / f"animation_{args.view}.{fmt}")
+    out = Path(args.out) if args.out else animation_path(folder, args.view, fmt)
     log.info("animating %s (%s view) into %s", args.dir, args.view, out)
     print(animate(result, out, view=args.view, fps=args.fps, seconds=args.seconds))
     return 0

@@ -666,9 +666,9 @@ class Guide:
         self.taken_at = [0.0]  # simulated time each reference was taken at
         self._planned_centers = ocp.situation.obstacle_center.copy()
         pairs = collision_pairs(ctx.system.n_agents, len(ctx.obstacle_names))  # the first rows of X
-        self._obstacle_rows = [
-            (i, ctx.obstacle_names[z]) for i, (_, _, _, z) in enumerate(pairs) if z is not None
-        ]
+        self._obstacle_rows = {  # row -> obstacle name
+            i: ctx.obstacle_names[z] for i, (_, _, _, z) in enumerate(pairs) if z is not None
+        }
 
     def update(self, x: np.ndarray) -> float:
         """Set the OCP's reference for the measured state x; returns the reference time tau."""
@@ -718,9 +718,9 @@ class Guide:
         for dt in np.arange(0.0, self.AHEAD + 1e-9, ref.h):
             env = obstacle_env(s.obstacle_center + dt * s.obstacle_velocity, s.obstacle_shape)
             g = cs(ref.state(self.tau + dt), env)
-            hit = [i for i, _ in self._obstacle_rows if g[i] < cs.lower[i]]
+            hit = [i for i in self._obstacle_rows if g[i] < cs.lower[i]]
             if hit:
-                name = dict(self._obstacle_rows)[hit[0]]
+                name = self._obstacle_rows[hit[0]]
                 return f"{name} moved onto the reference {dt:.1f} s ahead"
         return None
 

@@ -315,6 +315,10 @@ def task_space_dynamics(
 # ----------------------------------------------------------------------------- builders
 
 
+#: The frame where an agent's arm sits on its base (after the base's own x, y, ... joints).
+MOUNT = "mount"
+
+
 def base_joints(dofs: list[str], link: Link) -> list[Joint]:
     """Base coordinates as joints: world translations then x-y-z Euler angles.
 

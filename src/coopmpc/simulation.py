@@ -442,9 +442,7 @@ def _run(
         log.info("planning the guide's way to the goal (%s)", problem.guide.planner)
         reference = planned(context, problem.x0)
     ocp = problem.ocp()
-    # the scenario's options are its own solver's; another back-end takes only those given here
-    base_options = problem.solver_options if solver == problem.solver else {}
-    backend = make_backend(solver, ocp, {**base_options, **(solver_options or {})}, problem.time_limit)
+    backend = make_backend(solver, ocp, problem.options_for(solver, solver_options), problem.time_limit)
     estimator = None if problem.estimator is None else LoadEstimator(ocp, problem.estimator)
     guide = None if reference is None else Guide(context, ocp, reference, paced=True)
     controller = Controller(ocp, backend, problem.error_margin, estimator, guide)

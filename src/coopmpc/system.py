@@ -34,6 +34,7 @@ from coopmpc.object import (
     object_representation_jacobian,
 )
 from coopmpc.robots import (
+    MOUNT,
     Chain,
     forward_kinematics,
     geometric_jacobian,
@@ -288,7 +289,7 @@ class System:
             residuals.append(grasp_error(p_E, R_E, p_O, R_O, grasp))
             frames = forward_kinematics(agent.chain, qi)
             names = list(frames)  # the base's own joints (its x, y, ... travel) are not links
-            links.append([frames[n].p for n in names[names.index("mount") if "mount" in names else 0 :]])
+            links.append([frames[n].p for n in names[names.index(MOUNT) if MOUNT in names else 0 :]])
             fb = frames[agent.body.frame]
             c, P = ellipsoid_in_frame(fb.p, fb.R, agent.body.center, agent.body.shape)
             bodies_c.append(c)

@@ -42,6 +42,11 @@ def default_format() -> str:
     return "mp4" if ffmpeg_path() else "gif"
 
 
+def animation_path(folder: str | Path, view: str, fmt: str) -> Path:
+    """Where a run folder's animation goes unless told: ``animation_<view>.<format>``."""
+    return Path(folder) / f"animation_{view}.{fmt}"
+
+
 def frame_indices(t: np.ndarray, fps: int, seconds: float, until: float | None = None) -> np.ndarray:
     """Recorded points shown: evenly spaced in time up to ``until`` (default: the end), at
     most ``fps * seconds`` of them, the first and the last shown always."""

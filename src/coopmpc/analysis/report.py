@@ -118,7 +118,7 @@ def run_report(folder: str | Path, animation: str | None = "auto", view: str = "
     """Write ``folder/report.html`` for the run in ``folder`` (its ``result.npz``): the plots
     missing are drawn, the animation made (``animation``: ``mp4``, ``gif``, ``auto`` (MP4 when
     ffmpeg is there) or None for none)."""
-    from coopmpc.analysis.animation import animate, default_format
+    from coopmpc.analysis.animation import animate, animation_path, default_format
     from coopmpc.analysis.metrics import compute_metrics, metrics_rows
     from coopmpc.analysis.plots import plot_result
     from coopmpc.result import load_result
@@ -134,7 +134,7 @@ def run_report(folder: str | Path, animation: str | None = "auto", view: str = "
     clip = None
     if animation is not None and len(result.t) >= 2:
         fmt = default_format() if animation == "auto" else animation
-        clip = folder / f"animation_{view}.{fmt}"
+        clip = animation_path(folder, view, fmt)
         if not clip.exists() or clip.stat().st_mtime < (folder / "result.npz").stat().st_mtime:
             log.info("animating the run (%s view) into %s", view, clip)
             animate(result, clip, view=view)
@@ -206,7 +206,7 @@ def campaign_report(folder: str | Path, worst: int = 5, animation: str | None = 
     """Write ``folder/report.html`` for a campaign: its summary, the outcome plot, and the
     table of cases, the failed ones first; the ``worst`` failed cases whose runs were kept
     get reports of their own, linked from the table."""
-    from coopmpc.campaign import Campaign, format_summary
+    from coopmpc.campaign import Campaign, format_summary, worst_first
 
     folder = Path(folder)
     campaign = Campaign(folder)
@@ -214,8 +214,7 @@ def campaign_report(folder: str | Path, worst: int = 5, animation: str | None = 
     if not summary_file.exists():
         raise FileNotFoundError(f"{folder}: no campaign summary here (written by 'coopmpc sweep')")
     summary = json.loads(summary_file.read_text())
-    rows = campaign.rows()
-    rows.sort(key=lambda r: (bool(r.get("reached")), -float(r.get("final_position_error") or 0)))
+    rows = worst_first(campaign.rows())
     linked = {}
     for row in [r for r in rows if not r.get("reached")][:worst]:
         run = folder / "runs" / row["case"]
