@@ -168,6 +168,16 @@ def test_a_local_campaign_compiles_once_records_every_case_and_resumes(tmp_path,
     with pytest.raises(ScenarioError, match="another sweep spec"):
         run_campaign(_spec(**{**spec.model_dump(), "seed": 1}), tmp_path, out, progress=False)
 
+    row = out / "cases" / "00001.json"  # damaged: moved aside, its case run again, nothing else
+    row.write_text(row.read_text()[:30])
+    run_campaign(spec, tmp_path, out, workers=1, progress=False)
+    record = json.loads((out / "campaign.json").read_text())
+    assert record["sessions"][2]["cases_run"] == 1 and row.with_name("00001.json.damaged").exists()
+    assert list(load_campaign(out)["verdict"]) == list(table["verdict"])
+    (out / "campaign.json").write_text("{")
+    with pytest.raises(ScenarioError, match="campaign.json is damaged"):
+        run_campaign(spec, tmp_path, out, progress=False)
+
 
 def _dask(*args: str, log: Path) -> subprocess.Popen:
     return subprocess.Popen(

@@ -480,7 +480,15 @@ class Campaign:
         record = self.folder / "campaign.json"
         mine = {"spec": spec.model_dump(mode="json"), "base": base}
         if record.exists():
-            theirs = json.loads(record.read_text())
+            try:
+                theirs = json.loads(record.read_text())
+                if not isinstance(theirs, dict):
+                    raise ValueError("not a campaign record")
+            except (OSError, ValueError) as e:
+                raise ScenarioError(
+                    f"{record} is damaged ({e}); delete it to go on: the finished cases in "
+                    f"{self.rows_dir} are kept, and those of the same spec are not run again"
+                ) from None
             for key in ("spec", "base"):
                 if theirs.get(key) != mine[key]:
                     what = "sweep spec" if key == "spec" else "base scenario"
@@ -503,17 +511,27 @@ class Campaign:
         self.record["sessions"].append(session)
         self._save_record()
 
-    def done(self) -> set[str]:
-        """The ids of the cases with a row."""
-        return {p.stem for p in self.rows_dir.glob("*.json")}
-
     def save_row(self, row: dict[str, Any]) -> None:
         """Write one case's row (atomically: a stopped campaign keeps every finished case)."""
         write_text_atomic(self.rows_dir / f"{row['case']}.json", json.dumps(row))
 
     def rows(self) -> list[dict[str, Any]]:
-        """Every finished case's row, in case order."""
-        return [json.loads(p.read_text()) for p in sorted(self.rows_dir.glob("*.json"))]
+        """Every finished case's row, in case order. A row file that cannot be read (a
+        damaged disk, an edit) is moved aside to ``<id>.json.damaged``, with a warning: its
+        case is not finished and runs again."""
+        rows = []
+        for path in sorted(self.rows_dir.glob("*.json")):
+            try:
+                row = json.loads(path.read_text())
+                if not isinstance(row, dict) or not {"case", "verdict"} <= set(row):
+                    raise ValueError("not a case's row")
+            except (OSError, ValueError) as e:
+                aside = path.with_name(path.name + ".damaged")
+                os.replace(path, aside)
+                log.warning("%s is damaged (%s): moved to %s; its case runs again", path, e, aside.name)
+                continue
+            rows.append(row)
+        return rows
 
     def write_table(self) -> Path:
         """``campaign.parquet``: one row per finished case."""
@@ -699,7 +717,10 @@ def run_campaign(
     for case in sweep_cases(spec):  # every field path checked before anything runs
         items.append((case, case_data(base, case)))
     campaign.open(spec, base)
-    finished = campaign.done()
+    changes = {c.id: json.dumps(c.changes) for c, _ in items}
+    # a case is finished when its row holds its changes (a folder's rows of other cases run again)
+    done = [r for r in campaign.rows() if changes.get(r["case"]) == r.get("changes")]
+    finished = {r["case"] for r in done}
     pending = [(c, d) for c, d in items if c.id not in finished]
     keep = spec.keep if keep is None else keep
     log.info(
@@ -739,8 +760,7 @@ def run_campaign(
                     )
                 )
             case_of = {f.key: c for f, (c, _) in zip(futures, pending, strict=True)}
-            before = [r["verdict"] for r in campaign.rows()]
-            bar = _ProgressLine(len(items), before) if progress else None
+            bar = _ProgressLine(len(items), [r["verdict"] for r in done]) if progress else None
             for future in as_completed(futures):
                 case = case_of[future.key]
                 try:
