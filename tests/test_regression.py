@@ -28,16 +28,19 @@ def test_paper_scenario_converges_with_rti_and_violates_nothing(name):
 
 
 @pytest.mark.parametrize("factor", [1.3, 0.7])
-def test_a_wrong_object_mass_never_leads_to_a_collision_or_a_fallback(factor):
+def test_a_wrong_object_mass_never_leads_to_a_collision_a_violation_or_a_fallback(factor):
     """paper-1 with the plant's object 30 % heavier or lighter than the model, with rti: the
     controller settles off its goal (no integral action) but stays safe: no collision at any
     recorded point, no fallback storm (with hard constraints it fell back at 726 of 800
-    samples and collided), the grasp rigid, and the run complete."""
+    samples and collided), nothing violated at any recorded point (the margin learns the
+    prediction error; capped at a quarter of a speed bound, the lighter object crossed one by
+    10 % at 2 points), the grasp rigid, and the run complete."""
     scenario = coopmpc.load_scenario("paper-1")
     scenario = scenario.with_changes({"plant.object.mass": factor * scenario.object.mass})
     m = compute_metrics(coopmpc.simulate(scenario, solver="rti"))
     assert m.complete, m.status
     assert min(m.min_clearance.values()) > 0, m.min_clearance
+    assert m.violation_points == 0, m.violations
     assert m.fallbacks < 0.01 * m.samples, m.first_failure
     assert m.u_bound_violations == 0
     assert m.max_grasp_residual < 1e-6

@@ -238,3 +238,26 @@ def test_prediction_error_margin_is_nil_for_a_perfect_model_and_learns_a_heavier
     speed = [i for i, kind in enumerate(ocp.state_set.kinds) if kind == "velocity"]
     assert margins["model"].max() < 2e-3  # RK4, 2 substeps of 0.05 s, accelerating at u_max / 3
     assert margins["heavier"][speed].max() > 10 * margins["model"][speed].max()
+
+
+def test_a_margin_larger_than_the_room_keeps_half_of_every_row(paper1):
+    """However large the observed prediction error, the tightened bounds keep half of a
+    two-sided row's interval and half of a one-sided row's bound size (then the slacks,
+    not an empty interval, take what the plant does beyond them)."""
+    from coopmpc.constraints import MAX_STATE_MARGIN, bound_scale, margin_cap
+
+    ocp = paper1.ocp()
+    cs = ocp.state_set
+    lo0, hi0 = ocp._state_bounds(0.0)
+    ocp.set_parameters(state_margin=np.full(len(cs.lower), 1e6))
+    lo, hi = ocp._state_bounds(0.0)
+    two = np.isfinite(cs.lower) & np.isfinite(cs.upper)
+    assert two.any() and (~two).any()  # paper-1 has both kinds of rows
+    np.testing.assert_allclose((hi - lo)[two], (1 - MAX_STATE_MARGIN) * (cs.upper - cs.lower)[two])
+    one = ~two & np.isfinite(cs.lower)
+    np.testing.assert_allclose((lo - lo0)[one], MAX_STATE_MARGIN * bound_scale(cs.lower, cs.upper)[one])
+    np.testing.assert_array_equal(margin_cap(np.array([-1.0]), np.array([1.0])), [MAX_STATE_MARGIN])
+    # a small margin is taken as it is
+    ocp.set_parameters(state_margin=np.full(len(cs.lower), 1e-3))
+    lo, hi = ocp._state_bounds(0.0)
+    np.testing.assert_allclose(lo[two], lo0[two] + 1e-3)

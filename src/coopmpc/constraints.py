@@ -116,6 +116,24 @@ def bound_scale(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
     return np.where(scale > 0, scale, 1.0)
 
 
+#: The largest share of a state row's room that ``Situation.state_margin`` may take: of a
+#: two-sided row's interval (both sides together; a speed bound of +-1 keeps at least
+#: +-0.5), of a one-sided row's bound size. Half, not less: on paper-1 with the object 30 %
+#: lighter, rti's elbow speeds chatter sample to sample and the one-step prediction errors
+#: ask for 0.79 of a speed bound; a cap at a quarter let them cross it by 10 %.
+MAX_STATE_MARGIN = 0.5
+
+
+def margin_cap(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """The largest margin each row's bounds may move in by, per side: :data:`MAX_STATE_MARGIN`
+    of half a two-sided row's interval (what stays is that share of it), of a one-sided
+    row's bound size."""
+    two_sided = np.isfinite(lower) & np.isfinite(upper)
+    with np.errstate(invalid="ignore"):
+        half_width = np.where(two_sided, 0.5 * (upper - lower), bound_scale(lower, upper))
+    return MAX_STATE_MARGIN * half_width
+
+
 def relative_margins(g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
     """Each row's distance to its nearer bound over :func:`bound_scale`: negative where violated."""
     with np.errstate(invalid="ignore"):

@@ -58,6 +58,7 @@ from coopmpc.constraints import (
     bound_scale,
     input_bounds,
     input_constraints,
+    margin_cap,
     obstacle_env,
     state_constraints,
 )
@@ -340,9 +341,10 @@ class Situation:
     matrix P (Z, 3, 3) at the current time, and the bounds (:class:`~coopmpc.constraints.Limits`).
     ``slack_weight``: rho of the exact penalty on the softened state constraints, per unit of
     violation relative to the row's bound (:class:`SoftConstraints`). ``state_margin``: a further
-    tightening of each state-constraint row (absolute, in the row's units; at most a quarter
-    of the row's bound size is used), for instance the model's observed prediction error
-    (:class:`~coopmpc.controller.PredictionErrorMargin`).
+    tightening of each state-constraint row (absolute, in the row's units; at most
+    :data:`~coopmpc.constraints.MAX_STATE_MARGIN` of the row's room is used,
+    :func:`~coopmpc.constraints.margin_cap`), for instance
+    the model's observed prediction error (:class:`~coopmpc.controller.PredictionErrorMargin`).
     """
 
     x_des: np.ndarray
@@ -783,12 +785,13 @@ class OptimalControlProblem:
 
     def _state_bounds(self, backoff: float) -> tuple[np.ndarray, np.ndarray]:
         """The state constraints' bounds in the current limits, tightened by ``backoff`` (relative)
-        and by the situation's ``state_margin`` (absolute, capped at a quarter of the bound size)."""
+        and by the situation's ``state_margin`` (absolute, capped by
+        :func:`~coopmpc.constraints.margin_cap`)."""
         cs = self.current_state_set
         lo, hi = cs.tightened(backoff)
         margin = self.situation.state_margin
         if margin is not None:
-            margin = np.minimum(np.maximum(margin, 0.0), 0.25 * bound_scale(cs.lower, cs.upper))
+            margin = np.minimum(np.maximum(margin, 0.0), margin_cap(cs.lower, cs.upper))
             lo, hi = lo + margin, hi - margin
         return lo, hi
 
