@@ -45,28 +45,50 @@ def test_prediction_jacobian_against_finite_differences(paper1, rng):
     theta = _truth(paper1)
     _, H = est._predict(x, u, theta)
     H = np.asarray(H)
-    for col, k in enumerate(est.index):
-        step = 1e-6 * max(1.0, abs(theta[k]))
-        hi, lo = theta.copy(), theta.copy()
-        hi[k] += step
-        lo[k] -= step
-        fd = (np.asarray(ocp.F(x, u, hi)[0]) - np.asarray(ocp.F(x, u, lo)[0])).ravel() / (2 * step)
-        assert np.allclose(H[:, col], fd, rtol=1e-5, atol=1e-8), OBJECT_PARAMETERS[k]
+    assert H.shape == (nx, nx + len(est.index))
+
+    def central(shift_x, shift_theta):
+        hi = np.asarray(ocp.F(x + shift_x, u, theta + shift_theta)[0]).ravel()
+        lo = np.asarray(ocp.F(x - shift_x, u, theta - shift_theta)[0]).ravel()
+        return hi - lo
+
+    for i in range(nx):  # the state's columns
+        step = np.zeros(nx)
+        step[i] = 1e-6
+        fd = central(step, np.zeros(len(theta))) / 2e-6
+        assert np.allclose(H[:, i], fd, rtol=1e-5, atol=1e-7), paper1.system.state_names[i]
+    for col, k in enumerate(est.index):  # the estimated parameters'
+        step = np.zeros(len(theta))
+        step[k] = 1e-6 * max(1.0, abs(theta[k]))
+        fd = central(np.zeros(nx), step) / (2 * step[k])
+        assert np.allclose(H[:, nx + col], fd, rtol=1e-5, atol=1e-8), OBJECT_PARAMETERS[k]
+
+
+def _holding_near_start(problem, theta, x):
+    """The input that makes the object's pose a critically damped oscillator about the start's
+    (computed torque on the closed chain with the true load: M (-2 v - e) = G^T u - g - C v)."""
+    system = problem.system
+    m = system.m
+    M, C, g, G, _ = (np.array(a) for a in system.coupled_param(x, theta))
+    v, e = x[m : 2 * m], x[:m] - problem.x0[:m]
+    wrench = g.ravel() + C @ v - M @ (2.0 * v + e)
+    return G @ np.linalg.solve(G.T @ G, wrench)
 
 
 def _excite(problem, theta_true, samples, noise, seed, walk=True):
-    """Measurements of the model driven by random inputs around the true holding wrench, and
-    the filter's estimates along them (``walk`` False: parameters known to be constant)."""
+    """Measurements of the model driven by random inputs about a law that holds the object
+    near its start (so that the random motion stays inside the model's bounds, far from a
+    singularity: free random inputs drove the chain into one), and the filter's estimates
+    along them (``walk`` False: parameters known to be constant)."""
     ocp = problem.ocp()
     still = {} if walk else {"mass_walk": 0.0, "wrench_walk": 0.0}
     est = LoadEstimator(ocp, EstimatorSettings(measurement_noise=max(noise, 1e-6), **still))
     gen = np.random.default_rng(seed)
     x = problem.x0.copy()
-    u_hold = problem.system.holding_wrench(x, theta_true)
     for _ in range(samples):
         y = x + noise * gen.standard_normal(len(x))
         est.observe(y)
-        u = u_hold + 0.5 * gen.standard_normal(len(u_hold))
+        u = _holding_near_start(problem, theta_true, x) + 0.5 * gen.standard_normal(problem.system.nu)
         est.applied(y, u)
         x = np.asarray(ocp.F(x, u, theta_true)[0]).ravel()
     est.observe(x + noise * gen.standard_normal(len(x)))

@@ -1,33 +1,38 @@
 """Online estimation of what the model gets wrong about the load: an extended Kalman filter
-on the object's parameters (eq. D15 of docs/model.md).
+on the measured state and the object's parameters (eq. D15 of docs/model.md).
 
 The controller measures the whole state (the object's pose and velocity, every joint), so
 what its model does not know sits in the object's parameters theta
 (:data:`~coopmpc.object.OBJECT_PARAMETERS`): the mass, the centre of mass and a constant
 external wrench (a push, an unmodelled load, and in effect every other force the model
-misses, lumped on the object). The filter's state is the vector pi of the estimated
-entries of theta, a random walk, observed through the model's own one-sample prediction:
+misses, lumped on the object). The filter's state is z = [x; pi]: the state and the
+vector pi of the estimated entries of theta, a random walk, with the OCP's own
+one-sample RK4 step F as the model and the noisy measurement y of the whole state:
 
-    pi_{k+1} = pi_k + w_k,                       w_k ~ N(0, W h)
-    y_{k+1}  = F(y_k, u_k, theta(pi_k)) + nu_k,  nu_k ~ N(0, V)
+    x_{k+1}  = F(x_k, u_k, theta(pi_k)) + q_k,   q_k ~ N(0, Q),  Q = sigma_m^2 I
+    pi_{k+1} = pi_k + w_k,                        w_k ~ N(0, W h)
+    y_k      = x_k + nu_k,                        nu_k ~ N(0, R),  R = sigma^2 I
 
-with F the OCP's RK4 step over one sample, y the measured states and u the input the
-controller applied. One update per sample:
+with u the input the controller applied and sigma_m a floor for what no parameter
+explains (the plant's integration against RK4's). One update per sample, iterated:
+with the prior zbar = [x_k; pi_k] and its covariance P (pi's block grown by W h),
 
-    P-  = P + W h,   pi_0 = pi-  (the estimate before this sample)
-    for j = 0, 1, 2 (iterated EKF: relinearised at the updated estimate):
-      H   = dF/dtheta (y_k, u_k, theta(pi_j)) T   (T picks the estimated entries)
-      e   = y_{k+1} - F(y_k, u_k, theta(pi_j)) - H (pi- - pi_j)
-      K   = P- H^T (H P- H^T + V)^-1,   pi_{j+1} = pi- + K e
-    P <- (I - K H) P- (I - K H)^T + K V K^T   (Joseph form)
+    zeta_0 = zbar
+    for j = 0, 1, 2 (relinearised at the updated estimate of [x_k; pi_k]):
+      H = [dF/dx, dF/dtheta T] (zeta_j)          (T picks the estimated entries)
+      e = y_{k+1} - F(zeta_j) - H (zbar - zeta_j)
+      S = H P H^T + Q + R,   K = P H^T S^-1,   zeta_{j+1} = zbar + K e
+    then, linearised at the last zeta: the prediction of z_{k+1} (mean y_{k+1} - e and
+    covariance A P A^T + diag(Q, 0), A = [H; 0 I]) updated by y_{k+1} (Joseph form).
 
-``V = (2 sigma^2 + sigma_model^2) I``: the noise sigma of y_{k+1} and that of y_k, which
-reaches y_{k+1} through dF/dy (close to the identity over one sample), and a floor for
-what no parameter explains (the plant's integration against RK4's). Why this filter and
-not one on the augmented state [x; pi] or a moving-horizon estimator: the state is
-measured, so filtering it buys nothing the controller needs, while the Jacobian here has
-as many columns as estimated parameters (1 to 10) instead of nx + those; a moving-horizon
-estimator would cost an NLP per sample for the same random-walk model.
+Why the state is filtered although it is measured: the noise of one measurement enters
+two consecutive one-step predictions, with opposite signs, so the errors of a filter
+that takes y_k as exact are correlated from sample to sample; treating them as
+independent throws away most of what the velocities say about an acceleration over
+many samples (the sum of the velocity changes is measured to sigma, not to sigma times
+the square root of their number). The filtered state is the estimator's own: the
+controller still gets the measurement. A moving-horizon estimator would cost an NLP
+per sample for the same random-walk model.
 
 What is observable: a wrench component acts on the object only in the task's directions
 (the others are not estimated); the mass is told apart from a vertical force only while
@@ -79,8 +84,9 @@ class EstimatorSettings:
 class LoadEstimator:
     """The extended Kalman filter of the module docstring, for one OCP's model.
 
-    The update is iterated (``ITERATIONS`` relinearisations at the updated estimate, a
-    Gauss-Newton step each on the sample's maximum a posteriori problem): the model is
+    The update is iterated (``ITERATIONS`` linearisations at the updated estimate of the
+    last sample's state and parameters, a Gauss-Newton step each on the sample's maximum a
+    posteriori problem): the model is
     nonlinear in the mass (the mass matrix is inverted), and the first samples move the
     estimate far from where the prior linearised it; one linearisation then left the
     filter overconfident (errors of six standard deviations on paper-1)."""
@@ -107,16 +113,21 @@ class LoadEstimator:
             std.append(getattr(settings, f"{group}_std") * scale[group])
             walk.append(getattr(settings, f"{group}_walk") * scale[group])
         self.theta = theta0.copy()
-        self.P = np.diag(np.square(std))
         self.W = np.diag(np.square(walk))
         nx = system.nx
-        self.V = (2 * settings.measurement_noise**2 + settings.model_noise**2) * np.eye(nx)
+        self.R = settings.measurement_noise**2 * np.eye(nx)
+        self.Q = settings.model_noise**2 * np.eye(nx)
+        self.P0 = np.diag(np.square(std))  # the parameters' prior
+        self.P: np.ndarray | None = None  # of [x; pi], from the first measurement on
         x, u, th = ca.SX.sym("x", nx), ca.SX.sym("u", system.nu), ca.SX.sym("theta", len(theta0))
         x_next = ocp.F(x, u, th)[0]
+        jac_theta = ca.jacobian(x_next, th)[:, self.index.tolist()]
         self._predict = ca.Function(
-            "load_estimator_prediction", [x, u, th], [x_next, ca.jacobian(x_next, th)[:, self.index.tolist()]]
+            "load_estimator_prediction", [x, u, th], [x_next, ca.horzcat(ca.jacobian(x_next, x), jac_theta)]
         )
-        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self.x: np.ndarray | None = None  # the filtered state
+        self.min_mass = 1e-3 * float(system.theta_nominal[0])  # the estimate never goes below
+        self._u: np.ndarray | None = None  # the input applied since
 
     @property
     def estimate(self) -> np.ndarray:
@@ -126,31 +137,52 @@ class LoadEstimator:
     @property
     def std(self) -> np.ndarray:
         """Their standard deviations (the square roots of the covariance's diagonal)."""
-        return np.sqrt(np.clip(np.diag(self.P), 0.0, None))
+        P = self.P0 if self.P is None else self.P[self.ocp.system.nx :, self.ocp.system.nx :]
+        return np.sqrt(np.clip(np.diag(P), 0.0, None))
 
     def observe(self, y: np.ndarray) -> np.ndarray:
         """Take the measured state of this sample (after the input given to :meth:`applied` at
         the last one); return theta with the updated estimates."""
-        if self._last is None:
-            return self.theta.copy()
-        y_prev, u_prev = self._last
         y = np.asarray(y, float)
-        P = self.P + self.W * self.ocp.h
-        prior = self.theta[self.index].copy()
-        theta = self.theta.copy()
-        for _ in range(self.ITERATIONS):  # iterated EKF: relinearise at the updated estimate
-            pred, H = (np.asarray(a) for a in self._predict(y_prev, u_prev, theta))
-            e = y - pred.ravel() - H @ (prior - theta[self.index])
+        nx, n_pi = self.ocp.system.nx, len(self.index)
+        if self.P is None:  # the first measurement: the state is known to the noise
+            self.x, self.P = (
+                y.copy(),
+                np.block([[self.R, np.zeros((nx, n_pi))], [np.zeros((n_pi, nx)), self.P0]]),
+            )
+            return self.theta.copy()
+        if self._u is None:
+            return self.theta.copy()
+        P = self.P.copy()
+        P[nx:, nx:] += self.W * self.ocp.h
+        prior = np.r_[self.x, self.theta[self.index]]
+        zeta, theta = prior.copy(), self.theta.copy()
+        for j in range(self.ITERATIONS):  # relinearised at the updated estimate of [x_k; pi]
+            theta[self.index] = zeta[nx:]
+            theta[0] = max(theta[0], self.min_mass)
+            pred, H = (np.asarray(a) for a in self._predict(zeta[:nx], self._u, theta))
+            e = y - pred.ravel() - H @ (prior - zeta)
             if not (np.all(np.isfinite(e)) and np.all(np.isfinite(H))):
                 return self.theta.copy()  # a model evaluated where it is singular: keep the estimate
-            K = np.linalg.solve(H @ P @ H.T + self.V, H @ P).T
-            theta[self.index] = prior + K @ e
-            theta[0] = max(theta[0], 1e-3 * float(self.ocp.system.theta_nominal[0]))
-        I_KH = np.eye(len(prior)) - K @ H
-        self.P = I_KH @ P @ I_KH.T + K @ self.V @ K.T
+            PHt = P @ H.T
+            K = np.linalg.solve(H @ PHt + self.Q + self.R, PHt.T).T
+            if j < self.ITERATIONS - 1:
+                zeta = prior + K @ e
+        # linearised at the last zeta: predict [x_{k+1}; pi], then update by y_{k+1}
+        A = np.block([[H], [np.zeros((n_pi, nx)), np.eye(n_pi)]])
+        P_pred = A @ P @ A.T
+        P_pred[:nx, :nx] += self.Q
+        K = np.linalg.solve(P_pred[:nx, :nx] + self.R, P_pred[:nx, :]).T
+        z = np.r_[y - e, prior[nx:]] + K @ e
+        I_KH = np.eye(nx + n_pi)
+        I_KH[:, :nx] -= K
+        self.P = I_KH @ P_pred @ I_KH.T + K @ self.R @ K.T
+        self.x = z[:nx]
+        theta[self.index] = z[nx:]
+        theta[0] = max(theta[0], self.min_mass)
         self.theta = theta
         return self.theta.copy()
 
     def applied(self, y: np.ndarray, u: np.ndarray) -> None:
         """The state measured at this sample and the input applied from it."""
-        self._last = (np.array(y, float), np.array(u, float))
+        self._u = np.array(u, float)
