@@ -3,7 +3,8 @@
 The generated model must have each agent's dynamics (joint-space inertia, bias forces, end-effector
 Jacobian) and apply the inputs as J_i^T S^T u_i; then one sample from the same state with the
 same input must end where :class:`coopmpc.simulation.Plant` ends, to the 1e-6 m that stiff welds
-allow, for planar and 6-DOF teams, with an off-centre load and an external wrench.
+allow, for planar and 6-DOF teams, with an off-centre load and an external wrench. Redundant
+agents must stay on the model's redundancy resolution.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from helpers import Case, case, consistent_state, missing
 mujoco = pytest.importorskip("mujoco")
 
 import coopmpc  # noqa: E402
-from coopmpc.mujoco_plant import OBJECT_BODY, MujocoPlant, end_effector_site  # noqa: E402
+from coopmpc.mujoco_plant import OBJECT_BODY, MujocoPlant, end_effector_site, null_space_rows  # noqa: E402
 from coopmpc.robots import resolve_urdf  # noqa: E402
 from coopmpc.simulation import Plant  # noqa: E402
 from coopmpc.system import System  # noqa: E402
@@ -30,7 +31,7 @@ TIAGO_URDF = "package://tiago_description/robots/tiago_no_hand.urdf"
 @functools.cache
 def scenario(name: str) -> Case:
     """A built-in scenario with its problem, built once for the module."""
-    if name == "tiago-3-table":
+    if name in ("tiago-3-table", "aerial-2-bar"):
         try:
             resolve_urdf(TIAGO_URDF, Path.cwd())
         except FileNotFoundError:
@@ -44,10 +45,7 @@ def problem(name: str) -> coopmpc.Problem:
 
 
 def mujoco_plant(system: System, **options) -> MujocoPlant:
-    """A MujocoPlant; for redundant agents, the warning that their null space is free."""
-    if max(system.nq_agent) > system.m:
-        with pytest.warns(UserWarning, match="null-space motion free"):
-            return MujocoPlant(system, **options)
+    """A MujocoPlant of the system."""
     return MujocoPlant(system, **options)
 
 
@@ -230,7 +228,50 @@ def test_a_scenario_runs_on_mujoco_as_on_our_plant():
     assert np.max(np.abs(theirs.grasp_residual)) < 1e-5
 
 
-def test_redundant_agents_are_refused_by_the_mujoco_engine():
+def null_space_speed(plant: MujocoPlant) -> float:
+    """The largest null-space velocity |A_i q_dot_i| of MuJoCo's redundant agents, relative to
+    their largest joint speed (A_i from our chains' Jacobian at MuJoCo's joints)."""
+    system, data = plant.system, plant.data
+    worst = 0.0
+    q = data.qpos[plant.joint_qpos]
+    for i, agent in enumerate(system.agents):
+        dofs = plant.joint_dofs[system.q_slices[i]]
+        terms = system.agent_terms[i](q[system.q_slices[i]], np.zeros(len(dofs)))
+        J, B = np.asarray(terms[0]), np.asarray(terms[2])
+        A = null_space_rows(J, np.asarray(agent.resolution_weight(B)))
+        qdot = data.qvel[dofs]
+        worst = max(worst, float(np.abs(A @ qdot).max() / np.abs(qdot).max()))
+    return worst
+
+
+@pytest.mark.parametrize(
+    "name, pose, rates",
+    # pose in m and rad, rates (velocities and joints) in m/s, rad/s, m, rad: the welds'
+    # compliance, and for TIAGo's light wrist (4e-6 kg m^2) MuJoCo's softness of constraints
+    # on it, which lets its grasps give by 0.4 mm under the table
+    [("aerial-2-bar", 1e-5, 1e-4), ("tiago-3-table", 1e-3, 5e-2)],
+)
+def test_redundant_agents_stay_on_their_resolution_and_agree_with_our_plant(name, pose, rates, rng):
+    """Agents with more joints than the task has coordinates: MuJoCo's null-space constraints
+    keep their null-space velocity below 1 % of their joint speeds, and samples from the
+    model's states under random inputs around holding end where our plant ends."""
+    p = problem(name)
+    system, m = p.system, p.system.m
+    assert max(system.nq_agent) > m
+    ours, theirs = Plant(system), mujoco_plant(system, timestep=1e-4)
+    hold = system.holding_wrench(p.x0)
+    x = p.x0
+    for k in range(2):
+        u = hold + rng.normal(0.0, 2.0, hold.size)
+        _, xs_ours = ours.step(x, u, k * H, H)
+        _, xs = theirs.step(x, u, k * H, H)
+        assert null_space_speed(theirs) < 1e-2
+        np.testing.assert_allclose(xs[:, :m], xs_ours[:, :m], rtol=0, atol=pose)
+        np.testing.assert_allclose(xs[:, m:], xs_ours[:, m:], rtol=0, atol=rates)
+        x = xs_ours[-1]
+
+
+def test_a_redundant_team_builds_with_the_mujoco_engine():
     sc = coopmpc.load_scenario("aerial-2-bar")
-    with pytest.raises(coopmpc.ScenarioError, match="plant.engine: mujoco: agents .* null-space"):
-        coopmpc.build(sc.with_changes({"plant.engine": "mujoco"}))
+    scenario("aerial-2-bar")  # skips without example-robot-data
+    assert coopmpc.build(sc.with_changes({"plant.engine": "mujoco"})).plant.engine == "mujoco"

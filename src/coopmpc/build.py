@@ -369,7 +369,7 @@ def _plant_system(scenario: Scenario) -> System | None:
 
 
 def _check_engine(scenario: Scenario, system: System) -> None:
-    """A MuJoCo plant needs MuJoCo, and agents whose joints the task determines."""
+    """A MuJoCo plant needs MuJoCo."""
     if scenario.plant.engine != "mujoco":
         return
     try:
@@ -379,14 +379,6 @@ def _check_engine(scenario: Scenario, system: System) -> None:
             "plant.engine: mujoco needs MuJoCo, which is not installed: pip install 'coopmpc[mujoco]' "
             "(or use plant.engine: coopmpc)"
         ) from None
-    redundant = [a.name for a in system.agents if a.chain.nq > system.m]
-    if redundant:
-        raise ScenarioError(
-            f"plant.engine: mujoco: agents {redundant} have more joints than the task's {system.m} "
-            "coordinates; the model fixes their null-space motion by q_dot = H v_O, which in MuJoCo would "
-            "need a joint-level controller coopmpc does not have (the arms sag): use plant.engine: coopmpc "
-            "for this team"
-        )
 
 
 def _guide_settings(scenario: Scenario) -> GuideSettings | None:

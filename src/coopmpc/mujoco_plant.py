@@ -15,12 +15,20 @@ origin apply the external wrench ``theta[10:16]`` (world axes, moment about that
 The controls are constant over a sample, so the steps run inside MuJoCo without Python in the
 loop.
 
+An agent with more joints than task coordinates (TIAGo's base and arm, an aerial base with an
+arm) has null-space motion that its end-effector's does not determine. The model fixes it by
+the redundancy resolution ``q_dot_i = J^W_i v_i`` (docs/model.md D2), held by an ideal
+null-space force. Here it is a constraint of MuJoCo's own, solved with the welds: the
+resolution admits the rates with ``A_i q_dot_i = 0``, ``A_i = Z_i^T W_i`` (Z_i a basis of the
+null space of J_i), and each row of A_i is a fixed tendon with an equality constraint on its
+velocity (:func:`null_space_rows`); the rows depend on the configuration, so they are set
+before every MuJoCo step, and such teams step from Python, one MuJoCo step at a time.
+
 Requires MuJoCo (``pip install "mujoco>=3.2"``).
 """
 
 from __future__ import annotations
 
-import warnings
 import xml.etree.ElementTree as ET
 
 import casadi as ca
@@ -56,6 +64,10 @@ UNSTABLE = (
     mujoco.mjtWarning.mjWARN_BADQVEL,
     mujoco.mjtWarning.mjWARN_BADQACC,
 )
+
+#: Iterations that find the null-space force of redundant agents at a state set from outside
+#: (each one constraint solve at that state, carrying its force over; see ``_hold_null_spaces``).
+NULL_SPACE_SETTLING = 30
 
 WORLD_SITE = "world"
 OBJECT_BODY = "object"
@@ -176,6 +188,11 @@ def _agent_chain(parent: ET.Element, agent: Agent, collides: bool) -> ET.Element
     return frame
 
 
+def null_space_tendon(agent: Agent, k: int) -> str:
+    """The name of a redundant agent's k-th null-space tendon (and of its equality)."""
+    return f"{agent.name}/null_space_{k}"
+
+
 def end_effector_site(agent: Agent) -> str:
     """Name of the site at the agent's end-effector frame E_i."""
     return f"{agent.name}/ee"
@@ -270,6 +287,14 @@ def mjcf(
             solref=WELD_SOLREF,
             solimp=WELD_SOLIMP,
         )
+    tendons = ET.SubElement(root, "tendon")
+    for agent in system.agents:
+        for k in range(agent.chain.nq - system.m):  # a redundant agent's null-space rows
+            name = null_space_tendon(agent, k)
+            fixed = ET.SubElement(tendons, "fixed", name=name)
+            for joint in agent.chain.moving:  # coefficients set at every step
+                ET.SubElement(fixed, "joint", joint=f"{agent.name}/{joint.name}", coef="1")
+            ET.SubElement(equality, "tendon", name=name, tendon1=name, solref=WELD_SOLREF, solimp=WELD_SOLIMP)
     actuator = ET.SubElement(root, "actuator")
     for i, agent in enumerate(system.agents):
         names = system.input_names[i * system.m : (i + 1) * system.m]
@@ -279,16 +304,25 @@ def mjcf(
     return ET.tostring(root, encoding="unicode")
 
 
-def _warn_if_redundant(system: System) -> None:
-    """Warn that redundant agents' null-space motion is free here but fixed in the model."""
-    redundant = [a.name for a in system.agents if a.chain.nq > system.m]
-    if redundant:
-        warnings.warn(
-            f"MujocoPlant: agents {redundant} have more joints than the {system.m} task coordinates; "
-            "MuJoCo leaves their null-space motion free (nothing holds it against gravity) while the "
-            "model fixes it by q_dot = H v_O, so the two plants differ for them",
-            stacklevel=3,
-        )
+def _dense_inertia(model: mujoco.MjModel, data: mujoco.MjData, out: np.ndarray) -> None:
+    """MuJoCo's joint-space inertia as a dense matrix, into ``out`` (MuJoCo 3 keeps it in
+    ``data.qM`` and takes it as an argument; MuJoCo 4 reads it from ``data``)."""
+    if hasattr(data, "qM"):
+        mujoco.mj_fullM(model, out, data.qM)
+    else:
+        mujoco.mj_fullM(model, data, out)
+
+
+def null_space_rows(J: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """The rows A (unit length) of the velocity constraint ``A q_dot = 0`` that the redundancy
+    resolution ``q_dot = J^W v``, ``J^W = W^-1 J^T (J W^-1 J^T)^-1``, imposes (D2 of
+    docs/model.md): the rates it admits are those W-orthogonal to the null space of J, so
+    ``A = Z^T W`` with Z a basis of that null space. A force ``A^T lambda`` does no work on any
+    admitted motion: it is the model's ideal null-space force."""
+    m = J.shape[0]
+    Z = np.linalg.svd(J)[2][m:].T  # the null space of J (full row rank)
+    A = Z.T @ W
+    return A / np.linalg.norm(A, axis=1, keepdims=True)
 
 
 class MujocoPlant:
@@ -304,9 +338,8 @@ class MujocoPlant:
 
     Attributes: ``xml`` (the generated MJCF), ``model`` and ``data`` (MuJoCo's).
 
-    An agent with more joints than task coordinates is simulated as the physics has it: its
-    null-space motion is free (it sags under gravity), whereas the model fixes it by
-    ``q_dot_i = H_i v_O``; for such agents this plant is not the model's system (a warning says so).
+    An agent with more joints than task coordinates is held on its redundancy resolution by
+    MuJoCo constraints set before every step (:func:`null_space_rows`, the module docstring).
     """
 
     def __init__(
@@ -319,7 +352,6 @@ class MujocoPlant:
         floor: bool = False,
         integrator: str = "RK4",
     ) -> None:
-        _warn_if_redundant(system)
         self.system = system
         self.theta = np.array(system.theta_nominal if theta is None else theta, float)  # its own copy
         self.record, self.timestep = record, timestep
@@ -331,6 +363,30 @@ class MujocoPlant:
         free = self.model.joint(OBJECT_BODY)
         self._object_qpos, self._object_dof = int(free.qposadr[0]), int(free.dofadr[0])
         self._returned: np.ndarray | None = None
+        self._redundant = [self._null_space(i) for i, a in enumerate(system.agents) if a.chain.nq > system.m]
+        self._mass_matrix = np.zeros((self.model.nv, self.model.nv))
+
+    def _null_space(self, i: int) -> dict:
+        """Where agent i's null-space constraints live in MuJoCo's model."""
+        agent, model = self.system.agents[i], self.model
+        names = [null_space_tendon(agent, k) for k in range(agent.chain.nq - self.system.m)]
+        tendons = [model.tendon(name).id for name in names]
+        dofs = self.joint_dofs[self.system.q_slices[i]]
+        wraps = []  # per tendon: its wraps' addresses, in the order of the agent's joints
+        for t in tendons:
+            adr = np.arange(model.tendon_adr[t], model.tendon_adr[t] + model.tendon_num[t])
+            wrap_dofs = model.jnt_dofadr[model.wrap_objid[adr]]
+            wraps.append(np.array([adr[list(wrap_dofs).index(d)] for d in dofs]))
+        return {
+            "qpos": self.joint_qpos[self.system.q_slices[i]],
+            "dofs": dofs,
+            "W": None if agent.resolution == "inertia" else np.diag(np.asarray(agent.resolution, float)),
+            "wraps": wraps,
+            "tendons": np.array(tendons),
+            "length0": model.tendon_length0[tendons].copy(),
+            "equalities": [model.equality(name).id for name in names],
+            "site": model.site(end_effector_site(agent)).id,
+        }
 
     def _joint_addresses(self) -> tuple[np.ndarray, np.ndarray]:
         """qpos and qvel indices of the agents' joints, in the order of q in x."""
@@ -362,13 +418,57 @@ class MujocoPlant:
         xs = []
         previous = x
         for _ in range(self.record):
-            mujoco.mj_step(self.model, self.data, nstep=substeps)
+            if self._redundant:
+                for _ in range(substeps):
+                    self._hold_null_spaces()
+                    mujoco.mj_step(self.model, self.data)
+            else:
+                mujoco.mj_step(self.model, self.data, nstep=substeps)
             self._check_finite(t0)
             previous = self.state(previous)
             xs.append(previous)
         xs = np.array(xs)
         self._returned = xs[-1].copy()
         return t0 + h * np.arange(1, self.record + 1) / self.record, xs
+
+    def _hold_null_spaces(self) -> None:
+        """Each redundant agent's null-space rows at the current state (MuJoCo's own site
+        Jacobian, and inertia for ``resolution: inertia``) as its tendons' coefficients, with
+        the equalities' lengths set to the current ones: the next step keeps their velocities
+        at zero, not a length.
+
+        MuJoCo's constraints are soft: each leaves a share 1 - d (d <= 0.9999, the impedance)
+        of the acceleration it is to stop, which for light links (TIAGo's wrist has 4e-6 kg m^2
+        about its axis) is a fast drift. So the force the null-space rows needed at the last
+        step is carried over as an applied joint force, its part in the span of the new rows
+        (``A^T (A A^T)^-1 A tau``: an ideal constraint force still), and the constraint supplies
+        only its change. (Carrying the welds' forces over too made the grasps drift more.)"""
+        model, data, system = self.model, self.data, self.system
+        mujoco.mj_forward(model, data)
+        if any(r["W"] is None for r in self._redundant):
+            _dense_inertia(model, data, self._mass_matrix)
+        jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+        equality = data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY
+        for r in self._redundant:
+            dofs = r["dofs"]
+            rows = [np.flatnonzero(equality & (data.efc_id == eq))[0] for eq in r["equalities"]]
+            A_old = np.array([model.wrap_prm[adr] for adr in r["wraps"]])
+            needed = data.qfrc_applied[dofs] + A_old.T @ data.efc_force[rows]
+            mujoco.mj_jacSite(model, data, jacp, jacr, r["site"])
+            J = system.S @ np.vstack([jacp[:, dofs], jacr[:, dofs]])
+            W = self._mass_matrix[np.ix_(dofs, dofs)] if r["W"] is None else r["W"]
+            A = null_space_rows(J, W)
+            data.qfrc_applied[dofs] = A.T @ np.linalg.solve(A @ A.T, A @ needed)
+            # the rows' inverse weights (what MuJoCo scales their softness by) for these rows, not
+            # for the ones the model was compiled with
+            rows_full, weighted = np.zeros((len(A), model.nv)), np.zeros((len(A), model.nv))
+            rows_full[:, dofs] = A
+            mujoco.mj_solveM(model, data, weighted, rows_full)
+            model.tendon_invweight0[r["tendons"]] = np.sum(rows_full * weighted, axis=1)
+            q = data.qpos[r["qpos"]]
+            for row, adr, length0, eq in zip(A, r["wraps"], r["length0"], r["equalities"], strict=True):
+                model.wrap_prm[adr] = row
+                model.eq_data[eq, 0] = row @ q - length0
 
     def _check_finite(self, t0: float) -> None:
         """Raise if MuJoCo met a non-finite or huge control or state (it then resets the state)."""
@@ -397,6 +497,8 @@ class MujocoPlant:
         data.qvel[self._object_dof : self._object_dof + 3] = velocity[:3]
         data.qvel[self._object_dof + 3 : self._object_dof + 6] = R_O.T @ velocity[3:]  # body frame
         mujoco.mj_forward(model, data)
+        for _ in range(NULL_SPACE_SETTLING if self._redundant else 0):
+            self._hold_null_spaces()  # the null-space force this state needs, before any step
 
     def _object_pose_from_grasps(self) -> tuple[np.ndarray, np.ndarray]:
         """Mean object pose implied by the end-effector sites (rotation: nearest to the mean)."""
