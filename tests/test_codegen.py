@@ -285,3 +285,25 @@ def test_concurrent_processes_share_one_cache_entry(tmp_path: Path) -> None:
     libraries = list(tmp_path.glob("g-*.so"))
     assert len(libraries) == 1 and not list(tmp_path.glob(".*tmp"))
     assert codegen._damage(libraries[0]) is None
+
+
+@needs_compiler
+def test_a_function_compiled_later_runs_in_the_vm_until_its_library_is_ready(tmp_path: Path) -> None:
+    """compile_function_later: a miss returns at once and evaluates in CasADi's virtual machine
+    while the compiler runs in a thread, then the compiled library (same numbers); a hit is the
+    compiled function itself."""
+    from coopmpc.codegen import BackgroundCompile, compile_function_later
+
+    fn = make_function()
+    expected = [np.asarray(v) for v in fn(X0, P0)]
+    later = compile_function_later(fn, cache_dir=tmp_path)
+    assert isinstance(later, BackgroundCompile)
+    for got, want in zip(later(X0, P0), expected, strict=True):
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-12, atol=1e-12)
+    result = later.wait()
+    assert result.status == "compiled" and later.function is result.function
+    assert later.function.class_name() == "External"
+    for got, want in zip(later(X0, P0), expected, strict=True):
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-12, atol=1e-12)
+    again = compile_function_later(make_function(), cache_dir=tmp_path)
+    assert not isinstance(again, BackgroundCompile) and again.class_name() == "External"

@@ -102,16 +102,24 @@ def test_rti_never_applies_an_iterate_far_from_feasible(problem, rescue, done):
 
 
 def test_compiled_back_end_matches_the_virtual_machine(tmp_path, monkeypatch):
-    """ipopt with its oracles compiled to C (cached in tmp_path) gives the same solution."""
+    """ipopt with its oracles compiled to C (cached in tmp_path) gives the same solution. From an
+    empty cache it does not wait for the compiler: it solves in CasADi's virtual machine while
+    the oracles compile in the background, then on the compiled oracles."""
     monkeypatch.setenv("COOPMPC_CACHE", str(tmp_path))
     sc = case("paper-2")
     ocp = sc.ocp()
     x0 = near_goal(sc)
     vm = make_backend("ipopt", ocp, {"compile": False}).solve(x0, ocp.initial_guess(x0), None)
     compiled = make_backend("ipopt", ocp, {"compile": True}, None)
-    assert any(tmp_path.glob("*.so")), "nothing was compiled"
+    assert compiled.compiling()  # the cache was empty
+    early = compiled.solve(x0, ocp.initial_guess(x0), None)
+    assert early.objective == vm.objective  # still the virtual machine, whatever the compiler's progress
+    compiled.wait_for_compiler()
+    assert not compiled.compiling() and any(tmp_path.glob("*.so")), "nothing was compiled"
     sol = compiled.solve(x0, ocp.initial_guess(x0), None)
     assert sol.success and abs(sol.objective - vm.objective) <= 1e-9 * abs(vm.objective)
+    waited = make_backend("ipopt", ocp, {"compile": True, "wait_for_compiler": True}, None)
+    assert not waited.compiling()  # the cache hit
 
 
 def test_missing_compiler_warns_and_still_solves(monkeypatch, tmp_path):

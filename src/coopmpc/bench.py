@@ -83,6 +83,9 @@ def _com_shifted(scenario: Scenario, distance: float) -> list[float]:
     return com.tolist()
 
 
+#: The solver option of every benchmark run: times are measured on the compiled code.
+WAIT = {"wait_for_compiler": True}
+
 #: The named plant perturbations of ``coopmpc bench --plant``.
 PERTURBATIONS = ("nominal", "mass+30", "mass-30", "com", "noise", "push")
 
@@ -162,7 +165,8 @@ def _measure(
     out: Path | None,
 ) -> dict:
     """One closed loop and its row of the table."""
-    result = simulate(problem, solver=solver, duration=duration, out_dir=out)
+    # measured on the compiled code: wait for the compiler where the cache misses
+    result = simulate(problem, solver=solver, duration=duration, out_dir=out, solver_options=WAIT)
     m = compute_metrics(result)
     sim_time = len(result.t_sample) * problem.config.h
     loop_wall = result.meta["wall_time"] - result.meta["build_time"]
@@ -327,7 +331,7 @@ def scaling_study(
     for study, value, sc in variants:
         problem = build(sc)  # once, shared by the back-ends
         for solver in solvers:
-            result = simulate(problem, solver=solver, duration=steps * sc.controller.h)
+            result = simulate(problem, solver=solver, duration=steps * sc.controller.h, solver_options=WAIT)
             st = result.solve_time[1:] if len(result.solve_time) > 1 else result.solve_time
             rows.append(
                 {

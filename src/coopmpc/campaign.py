@@ -328,7 +328,8 @@ def run_case(case: dict[str, Any], watch: Callable[[], None] | None = None) -> d
             duration=case.get("duration"),
             out_dir=out,
             progress=None if watch is None else (lambda _p: watch()),
-            solver_options=case.get("solver_options") or {},
+            # a case never runs on CasADi's VM while compiling (its results would depend on timing)
+            solver_options={"wait_for_compiler": True, **(case.get("solver_options") or {})},
         )
     m = compute_metrics(result)
     if out:

@@ -80,6 +80,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import threading
 import time
 import uuid
 import warnings
@@ -94,12 +95,14 @@ from coopmpc.files import PENDING, write_text_atomic
 
 __all__ = [
     "DEFAULT_FLAGS",
+    "BackgroundCompile",
     "CacheStatus",
     "CacheWarning",
     "CompileResult",
     "CompileWarning",
     "compile_function",
     "compile_function_info",
+    "compile_function_later",
     "default_cache_dir",
     "find_compiler",
 ]
@@ -245,9 +248,21 @@ def max_source_megabytes() -> float:
     return float(os.environ.get("COOPMPC_COMPILE_MAX_MB", "40"))
 
 
-def _compile(
+@dataclass(frozen=True)
+class _Job:
+    """What compiling one function takes: its source, the command and where the library goes."""
+
+    fn: ca.Function
+    source: str
+    command: list[str]
+    digest: str
+    library: Path
+
+
+def _locate(
     fn: ca.Function, cache_dir: Path | str | None, flags: Sequence[str], with_derivatives: bool
-) -> CompileResult:
+) -> _Job | CompileResult:
+    """The cache hit, a fallback (no compiler, no source, too large), or the job to compile."""
     name = fn.name()
     compiler = find_compiler()
     if compiler is None:
@@ -297,12 +312,22 @@ def _compile(
             "machine evaluates it instead. Set COOPMPC_COMPILE_MAX_MB to compile it anyway"
         )
         return CompileResult(fn, "fallback", None, digest)
+    return _Job(fn, source, command, digest, library)
+
+
+def _build(job: _Job) -> tuple[float, str | None]:
+    """Run the compiler of a job into its library: (seconds, None) or (seconds, the error).
+    Touches no CasADi object, so it can run in a thread of its own."""
+    name, library, command = job.fn.name(), job.library, job.command
+    folder = library.parent
     c_file = library.with_suffix(".c")
     tmp_lib = folder / f".{library.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
     PENDING.add(str(tmp_lib))
+    start = time.perf_counter()
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(c_file, source)  # kept next to the library for inspection and debugging
+        write_text_atomic(c_file, job.source)  # kept next to the library for inspection and debugging
+        megabytes = len(job.source) / 1e6
         _log(
             logging.INFO,
             "compiling",
@@ -313,38 +338,110 @@ def _compile(
             shlex.join(command),
             folder,
         )
-        start = time.perf_counter()
         proc = subprocess.run(
             [*command, str(c_file), "-o", str(tmp_lib), *_LIBS], capture_output=True, text=True, check=False
         )
-        seconds = time.perf_counter() - start
         if proc.returncode != 0:
             tail = (proc.stderr or proc.stdout).strip()[-2000:]
-            _warn(
+            return time.perf_counter() - start, (
                 f"compiling CasADi function {name!r} with {shlex.join(command)} failed (exit code "
                 f"{proc.returncode}):\n{tail}\nCheck the flags, or install gcc or set CC to a C compiler"
             )
-            return CompileResult(fn, "fallback", None, digest)
         size, checksum = _checksum(tmp_lib)
         os.replace(tmp_lib, library)
         write_text_atomic(_record(library), f"{size} {checksum}\n")
     except OSError as exc:
-        _warn(
-            f"cannot compile CasADi function {name!r} with {compiler!r} into {folder}: {exc}; install gcc, "
+        return time.perf_counter() - start, (
+            f"cannot compile CasADi function {name!r} with {command[0]!r} into {folder}: {exc}; install gcc, "
             "set CC to a working C compiler, or choose a writable cache_dir / $COOPMPC_CACHE"
         )
-        return CompileResult(fn, "fallback", None, digest)
     finally:
         tmp_lib.unlink(missing_ok=True)
         PENDING.discard(str(tmp_lib))
+    return time.perf_counter() - start, None
 
+
+def _load(job: _Job, seconds: float, error: str | None) -> CompileResult:
+    """The compiled library of a built job, loaded (or the fallback with a warning)."""
+    name = job.fn.name()
+    if error is not None:
+        _warn(error)
+        return CompileResult(job.fn, "fallback", None, job.digest)
     try:
-        compiled = ca.external(name, str(library))
+        compiled = ca.external(name, str(job.library))
     except RuntimeError as exc:
-        _warn(f"cannot load compiled library {library} for CasADi function {name!r}: {exc}")
-        return CompileResult(fn, "fallback", None, digest)
+        _warn(f"cannot load compiled library {job.library} for CasADi function {name!r}: {exc}")
+        return CompileResult(job.fn, "fallback", None, job.digest)
     _log(logging.INFO, "compiled", name, "compiled %s in %.1f s", name, seconds)
-    return CompileResult(compiled, "compiled", library, digest, seconds)
+    return CompileResult(compiled, "compiled", job.library, job.digest, seconds)
+
+
+def _compile(
+    fn: ca.Function, cache_dir: Path | str | None, flags: Sequence[str], with_derivatives: bool
+) -> CompileResult:
+    job = _locate(fn, cache_dir, flags, with_derivatives)
+    if isinstance(job, CompileResult):
+        return job
+    return _load(job, *_build(job))
+
+
+class BackgroundCompile:
+    """A CasADi function being compiled in a thread of its own: called, it runs in CasADi's
+    virtual machine until its library is built, then natively (the library is loaded by the
+    first call after the compiler finished, in the caller's thread). See
+    :func:`compile_function_later`."""
+
+    def __init__(self, job: _Job) -> None:
+        self._job = job
+        self.function: ca.Function = job.fn
+        self.result: CompileResult | None = None
+        self._built: tuple[float, str | None] | None = None
+        # not a daemon: a run that ends first still leaves the library in the cache for the next
+        self._thread = threading.Thread(target=self._run, name=f"compile {job.fn.name()}")
+        self._thread.start()
+
+    def _run(self) -> None:
+        self._built = _build(self._job)
+
+    @property
+    def done(self) -> bool:
+        """Whether the compiler has finished (the library may not be loaded yet)."""
+        return self._built is not None
+
+    def ready(self) -> CompileResult | None:
+        """The outcome once the compiler has finished (loading the library then), else None."""
+        if self.result is None and self._built is not None:
+            self.result = _load(self._job, *self._built)
+            self.function = self.result.function
+        return self.result
+
+    def wait(self) -> CompileResult:
+        """Wait for the compiler; the outcome."""
+        self._thread.join()
+        result = self.ready()
+        assert result is not None
+        return result
+
+    def __call__(self, *args: object, **kwargs: object) -> object:
+        if self.result is None and self._built is not None:
+            self.ready()
+        return self.function(*args, **kwargs)
+
+
+def compile_function_later(
+    fn: ca.Function,
+    cache_dir: Path | str | None = None,
+    flags: Sequence[str] = DEFAULT_FLAGS,
+    with_derivatives: bool = False,
+) -> ca.Function | BackgroundCompile:
+    """``fn`` compiled, without waiting for the compiler: from the cache if it is there (or
+    ``fn`` itself where nothing can be compiled, with the warning), otherwise a
+    :class:`BackgroundCompile` that evaluates ``fn`` in CasADi's virtual machine while the
+    compiler runs in a thread, and the compiled code from then on."""
+    job = _locate(fn, cache_dir, flags, with_derivatives)
+    if isinstance(job, CompileResult):
+        return job.function
+    return BackgroundCompile(job)
 
 
 def compile_function_info(

@@ -33,7 +33,7 @@ from coopmpc.estimation import LoadEstimator
 from coopmpc.guide import Guide, GuideContext, planned
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.result import Result
-from coopmpc.solvers import make_backend
+from coopmpc.solvers import compiling, make_backend
 from coopmpc.system import System
 
 if TYPE_CHECKING:
@@ -486,6 +486,9 @@ def _run(
         "true_parameters": [] if estimator is None else plant.theta[estimator.index].tolist(),
         "build_time": time.perf_counter() - wall0,
     }
+    in_vm = compiling(backend)  # the compiler still runs: the first samples run in CasADi's VM
+    if in_vm:
+        log.info("the compiler runs in the background; CasADi's virtual machine solves until it is done")
     log.info("running %d samples of %g s (%g s simulated)", steps, h, duration)
     rec = _Recorder(problem, ocp, world, meta)
     rec.guide = guide
@@ -509,6 +512,10 @@ def _run(
                 measured = x if truth.noise_std is None else x + noise.normal(0.0, truth.noise_std)
                 info = controller.step(measured)
                 interrupts.check()  # a solver may have swallowed the signal
+                if in_vm and not compiling(backend):  # the background compiler has finished
+                    in_vm = False
+                    meta["compiled_from"] = t + h
+                    log.info("compiled code in use from t = %g s (sample %d)", t + h, k + 1)
                 pending.append(info.u)
                 applied = pending.popleft()
                 plant.theta[10:16] = truth.disturbance(t, pushes)

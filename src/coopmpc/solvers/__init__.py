@@ -85,6 +85,11 @@ class BackendOptions(BaseModel):
         default_factory=compile_by_default,
         description="generate and compile the solver's functions to C (cached); default from COOPMPC_COMPILE",
     )
+    wait_for_compiler: bool = Field(
+        False,
+        description="with compile, on a cache miss: false starts in CasADi's virtual machine while the "
+        "compiler runs in the background and takes the compiled code once it is ready; true waits for it",
+    )
     slack_tol: float = Field(
         1e-6, gt=0, description="largest slack (relative to its bound) of a solve reported as a success"
     )
@@ -108,10 +113,21 @@ class Backend(Protocol):
 
 def prebuild(backend: Backend) -> None:
     """Build (and compile) now whatever the back-end would build at the first sample needing
-    it (its optional ``prebuild()``, e.g. ``rti``'s IPOPT rescue): before a campaign's cases."""
+    it (its optional ``prebuild()``, e.g. ``rti``'s IPOPT rescue), and wait for what it compiles
+    in the background: before a campaign's cases."""
     build_rest = getattr(backend, "prebuild", None)
-    if build_rest is not None:
-        build_rest()
+    rest = build_rest() if build_rest is not None else None
+    for part in (backend, rest):
+        wait = getattr(part, "wait_for_compiler", None)
+        if wait is not None:
+            wait()
+
+
+def compiling(backend: Backend) -> bool:
+    """Whether the back-end still runs some function in CasADi's virtual machine while its
+    compiled code is being built (``wait_for_compiler: false``)."""
+    still = getattr(backend, "compiling", None)
+    return bool(still()) if still is not None else False
 
 
 BACKENDS: dict[str, type[Backend]] = {}

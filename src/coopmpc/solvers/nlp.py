@@ -18,7 +18,7 @@ import casadi as ca
 import numpy as np
 from pydantic import ConfigDict, model_validator
 
-from coopmpc.codegen import compile_function
+from coopmpc.codegen import BackgroundCompile, compile_function, compile_function_later
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.solvers import BackendOptions, Solution, judged, register
 
@@ -116,11 +116,36 @@ class NlpsolBackend:
             self.options.update(self.time_limit_option(time_limit))
         nlp = ocp.transcribe(ca.MX)[0] if ocp.soft is None else ocp.soft_nlp(ca.MX)
         solver = ca.nlpsol("ocp", self.plugin, nlp, self.options)
+        self._nlp = nlp
+        self._pending: dict[str, BackgroundCompile] = {}
         if compile_code:  # nlpsol's function cache, prepopulated with the compiled oracles
-            cache = {name: compile_function(solver.get_function(name)) for name in self.oracles}
-            solver = ca.nlpsol("ocp", self.plugin, nlp, {**self.options, "cache": cache})
+            build = compile_function if checked.wait_for_compiler else compile_function_later
+            oracles = {name: build(solver.get_function(name)) for name in self.oracles}
+            self._pending = {n: f for n, f in oracles.items() if isinstance(f, BackgroundCompile)}
+            if not self._pending:
+                solver = self._with_cache(oracles)
         self.solver = solver
+        self._oracles = oracles if compile_code else {}
         self.options["compile"] = compile_code
+
+    def _with_cache(self, oracles: dict[str, ca.Function]) -> ca.Function:
+        """The nlpsol with its function cache prepopulated with the (compiled) oracles."""
+        options = {k: v for k, v in self.options.items() if k != "compile"}  # compile: ours, reported
+        return ca.nlpsol("ocp", self.plugin, self._nlp, {**options, "cache": oracles})
+
+    def compiling(self) -> bool:
+        """Whether the solver still runs in CasADi's virtual machine while its oracles are
+        compiled; once they are, the solver is rebuilt on them (at the next solve)."""
+        if self._pending and all(f.ready() is not None for f in self._pending.values()):
+            self.solver = self._with_cache({n: getattr(f, "function", f) for n, f in self._oracles.items()})
+            self._pending = {}
+        return bool(self._pending)
+
+    def wait_for_compiler(self) -> None:
+        """Wait for the oracles compiled in the background (and take them)."""
+        for f in self._pending.values():
+            f.wait()
+        self.compiling()
 
     def plugin_options(self, ocp: OptimalControlProblem) -> dict[str, Any]:
         """Options that depend on the problem."""
@@ -142,6 +167,7 @@ class NlpsolBackend:
         args = dict(x0=w0, p=ocp.parameters(x0), lbx=lbx, ubx=ubx, lbg=ocp.lbg, ubg=ocp.ubg)
         if lam_guess is not None:
             args["lam_g0"] = lam_guess
+        self.compiling()  # takes the compiled oracles once they are ready
         start = time.perf_counter()
         try:
             out = self.solver(**args)

@@ -51,7 +51,7 @@ import casadi as ca
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from coopmpc.codegen import compile_function
+from coopmpc.codegen import BackgroundCompile, compile_function, compile_function_later
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.solvers import Backend, BackendOptions, Solution, judged, register
 
@@ -154,7 +154,8 @@ class GaussNewtonQP:
             "coopmpc_res", [w, p], [nlp["g"], nlp["f"], first(p[:nx], w[ocp.layout.u_index(0)], p)]
         )
         if options["compile"]:
-            lin, res = compile_function(lin), compile_function(res)
+            build = compile_function if options["wait_for_compiler"] else compile_function_later
+            lin, res = build(lin), build(res)  # two compilers at once when both are missing
         self.lin, self.res = lin, res
         self.eye = ca.DM.eye(ocp.layout.nw)
         self._version = self._cost_version = -1
@@ -340,6 +341,16 @@ class _SqpBase:
         self.time_limit = time_limit
         self.gn = GaussNewtonQP(ocp, merged)
 
+    def compiling(self) -> bool:
+        """Whether a function still runs in CasADi's virtual machine while it is compiled."""
+        return any(isinstance(f, BackgroundCompile) and f.ready() is None for f in (self.gn.lin, self.gn.res))
+
+    def wait_for_compiler(self) -> None:
+        """Wait for the functions compiled in the background."""
+        for f in (self.gn.lin, self.gn.res):
+            if isinstance(f, BackgroundCompile):
+                f.wait()
+
     def merit_violation(self, g: np.ndarray, mu: float, elastic: bool) -> float:
         """The violation term of the l1 merit function: ``mu |violation|_1``, with the state rows
         weighted by their slack weights instead in elastic mode (the softened problem's cost)."""
@@ -516,9 +527,8 @@ class RtiBackend(_SqpBase):
         if self._rescue is None:
             from coopmpc.solvers import make_backend  # registered before this module
 
-            self._rescue = make_backend(
-                "ipopt", self.ocp, {"compile": self.options["compile"]}, self.time_limit
-            )
+            options = {k: self.options[k] for k in ("compile", "wait_for_compiler")}
+            self._rescue = make_backend("ipopt", self.ocp, options, self.time_limit)
         return self._rescue
 
     def softened(self, x0: np.ndarray, w_guess: np.ndarray, start: float, prep: float) -> Solution:
