@@ -2,14 +2,16 @@
 
 Run with ``python examples/realtime_loop.py [--scenario paper-1] [--duration S]``.
 Everything symbolic (the model, the OCP, the compiled linearisation) is built once,
-before the loop; each tick only measures the state, calls ``Controller.step`` and
-applies the input. Here the plant simulation stands in for the robot and its state
-estimator. Half way through, the operator sends a second goal (``set_goal``) and the
-obstacle is seen somewhere else (``set_obstacles``): both are runtime parameters of the
-compiled code, so nothing is rebuilt or compiled and the loop keeps its timing. The
-loop reports the rti back-end's two phases (preparation: the linearisation at the
-shifted plan, which a robot can run before the measurement arrives; feedback: the QP
-with the measurement) and every tick whose computation missed the sampling period.
+before the loop; each tick measures the state, calls ``Controller.step`` (the feedback:
+the QP with the measurement), applies the input, and then ``Controller.prepare`` (the
+linearisation at the shifted plan, which needs no measurement) while the robot moves.
+Here the plant simulation stands in for the robot and its state estimator. Half way
+through, the operator sends a second goal (``set_goal``) and the obstacle is seen
+somewhere else (``set_obstacles``): both are runtime parameters of the compiled code,
+so nothing is rebuilt or compiled and the loop keeps its timing (the feedback after
+such a change linearises anew). The loop reports the two phases (``StepInfo.prep_time``,
+``StepInfo.feedback_time``: the latency from the measurement to the input) and every
+tick whose computation missed the sampling period.
 """
 
 import argparse
@@ -47,7 +49,9 @@ def main() -> None:
     h = problem.config.h
     built = time.perf_counter()
     ocp = problem.ocp()  # once: model, transcription, constraints
-    backend = make_backend("rti", ocp)  # once: generated C, compiled or loaded from the cache
+    # once: generated C, compiled or loaded from the cache (waiting for the compiler: a robot
+    # would not start on CasADi's virtual machine)
+    backend = make_backend("rti", ocp, {"wait_for_compiler": True})
     controller = Controller(ocp, backend)
     robot = Plant(problem.system)  # stands in for the robot and its state estimate
     print(f"{problem.name}: built in {time.perf_counter() - built:.1f} s, sampling period {1e3 * h:.0f} ms")
@@ -67,21 +71,26 @@ def main() -> None:
                 controller.set_obstacles(centers=centers)
             changed = time.perf_counter() - tick
             print(f"t = {k * h:.1f} s: new goal {np.round(goal, 3).tolist()} (set in {1e3 * changed:.1f} ms)")
-        info = controller.step(x)  # measure -> solve -> input
-        elapsed = time.perf_counter() - tick
-        tick_times.append(elapsed)
-        missed += elapsed > h
+        info = controller.step(x)  # measurement -> feedback -> input
+        _, xs = robot.step(x, info.u, k * h, h)  # the robot moves over one period, while ...
+        prepared = time.perf_counter()
+        controller.prepare()  # ... the controller prepares the next tick
+        computing = info.feedback_time + time.perf_counter() - prepared
+        tick_times.append(computing)
+        missed += computing > h
         fallbacks += info.fallback
         if k > 0:  # the first call converges fully (an initialisation)
-            prep.append(backend.last_preparation_time)
-            feedback.append(backend.last_feedback_time)
-        _, xs = robot.step(x, info.u, k * h, h)  # apply u over one period
+            prep.append(info.prep_time)
+            feedback.append(info.feedback_time)
         x = xs[-1]
 
     error = np.abs(x[: problem.system.m] - ocp.x_des[: problem.system.m])
     print(f"ticks {ticks}, missed deadlines {missed}, fallbacks {fallbacks}")
-    print(f"median preparation {1e3 * np.median(prep):.2f} ms, feedback {1e3 * np.median(feedback):.2f} ms")
-    print(f"longest tick {1e3 * max(tick_times):.1f} ms (deadline {1e3 * h:.0f} ms)")
+    print(
+        f"median preparation {1e3 * np.nanmedian(prep):.2f} ms, "
+        f"feedback (measurement to input) {1e3 * np.median(feedback):.2f} ms"
+    )
+    print(f"longest tick (feedback + preparation) {1e3 * max(tick_times):.1f} ms (deadline {1e3 * h:.0f} ms)")
     print(f"largest pose error to the current goal after {args.duration:.0f} s: {error.max():.2e} (m or rad)")
 
 

@@ -21,6 +21,7 @@ parameters and bounds); the warm start is kept.
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -55,6 +56,8 @@ class StepInfo:
     estimate: np.ndarray | None = None  # the load estimator's, when there is one (and its std)
     estimate_std: np.ndarray | None = None
     reference_time: float = float("nan")  # the guide's reference time tau tracked (NaN: no guide)
+    prep_time: float = float("nan")  # s, the preparation before the measurement (NaN: none)
+    feedback_time: float = float("nan")  # s, from the measurement to the input: the latency
 
 
 class PredictionErrorMargin:
@@ -72,10 +75,18 @@ class PredictionErrorMargin:
     Before the first comparison (the first sample) the margin is ``initial`` of each
     row's bound size: nothing is known yet of the model's error, and the first input,
     from rest and at full acceleration, is where a wrong load shows most. With a perfect
-    model e is the prediction's RK4 integration error alone (1e-3 of a speed bound at most
-    on paper-1, accelerating hard), and little changes. An empirical bound from data, not
-    a guarantee: a mismatch that grows faster than the margin learns can still cross a
-    bound (the slacks then keep the OCP solvable).
+    model the prediction error is the RK4 integration error alone (1e-3 of a speed bound at
+    most on paper-1, accelerating hard).
+
+    Between the points the OCP checks (the RK4 substeps, h / substeps apart) the plant's
+    curve can pass beyond the straight line through them, for a parabola by
+    ``|g''| d^2 / 8`` over a step d. Each row's error therefore also counts the bend of the
+    last interval's prediction, ``|g_0 - 2 g_1 + g_2| / 8`` over consecutive checked points
+    (on random paper-2 scenes an elbow's speed peaked beyond the points checked either side
+    and crossed its bound by 0.045 %; on paper-1 and paper-2 accelerating hard the plant's
+    curve left the straight line by up to 1.5 times the bend, which the factor covers).
+    An empirical bound from data, not a guarantee: a mismatch that grows faster than the
+    margin learns can still cross a bound (the slacks then keep the OCP solvable).
     """
 
     def __init__(
@@ -96,11 +107,15 @@ class PredictionErrorMargin:
             return self.initial * bound_scale(cs.lower, cs.upper)
         x_prev, u_prev = self.last
         s, cs = ocp.situation, ocp.current_state_set
-        x_pred = np.array(ocp.F(x_prev, u_prev, s.theta)[0]).ravel()
+        x_pred, x_sub = (np.array(a) for a in ocp.F(x_prev, u_prev, s.theta))
         env = obstacle_env(s.obstacle_center, s.obstacle_shape)
         g = cs(x, env)
-        e = np.abs(g - cs(x_pred, env))
-        e[self.clearance] /= 1.0 + np.maximum(g[self.clearance], 0.0)
+        checked = np.array([cs(p, env) for p in (x_prev, *x_sub.T, x_pred.ravel())])
+        e = np.abs(g - checked[-1])
+        bend = np.zeros_like(e)  # between the checked points (none with one RK4 substep)
+        if len(checked) > 2:
+            bend = np.max(np.abs(checked[:-2] - 2 * checked[1:-1] + checked[2:]), axis=0) / 8
+        e = (e + bend) / np.where(self.clearance, 1.0 + np.maximum(g, 0.0), 1.0)
         if not np.all(np.isfinite(e)):
             return None
         growth = np.maximum(e - self.errors[-1], 0.0) if self.errors else e
@@ -142,6 +157,9 @@ class Controller:
         self.plan: np.ndarray | None = None  # last applied plan's w
         self.lam: np.ndarray | None = None
         self.plan_age = 0  # samples since the plan was computed (its input index now)
+        #: the next sample's warm start and multipliers and the plan's age then, once prepared
+        self._prepared: tuple[np.ndarray, np.ndarray | None, int] | None = None
+        self._prep_time = float("nan")
 
     def set_goal(self, pose: np.ndarray, q_des: np.ndarray | None = None) -> None:
         """A new goal pose of the object (q_des by inverse kinematics unless given)."""
@@ -157,17 +175,42 @@ class Controller:
         :meth:`~coopmpc.ocp.OptimalControlProblem.set_parameters`)."""
         self.ocp.set_parameters(**values)
 
-    def _guess(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """The warm start: the last plan shifted to now, or (none, or older than the horizon)
-        the cold start that holds x."""
+    def prepare(self) -> None:
+        """The next sample's preparation, which needs no measurement: the warm start (the last
+        plan shifted one interval, its first state the plan's prediction) and, for a back-end
+        with a preparation phase (``rti``: the linearisation there), that phase. Call it after
+        applying the input; :meth:`step` then does only the feedback, and calls it itself if
+        it was not called. Without a plan (the start; a plan older than the horizon) there is
+        nothing to prepare: the cold start needs the measurement."""
+        start = time.perf_counter()
         ocp = self.ocp
-        if self.plan is None or self.plan_age + 1 >= ocp.N:
-            return ocp.initial_guess(x), None
-        self.plan_age += 1
-        guess = self.plan
-        for _ in range(self.plan_age):
-            guess = ocp.shifted_guess(guess, x)
-        return guess, (self.lam if self.plan_age == 1 else None)
+        self._prepared = None
+        if self.plan is not None and self.plan_age + 2 <= ocp.N:
+            age = self.plan_age + 1
+            guess = self.plan
+            for _ in range(age):
+                guess = ocp.shifted_guess(guess, None)
+            lam = self.lam if age == 1 else None
+            backend_prepare = getattr(self.backend, "prepare", None)
+            if backend_prepare is not None:
+                backend_prepare(guess, lam)
+            self._prepared = (guess, lam, age)
+        self._prep_time = time.perf_counter() - start
+
+    def _solve(self, x: np.ndarray) -> Solution:
+        """The feedback of the prepared sample at the measured state x (the cold start from x
+        if nothing could be prepared)."""
+        ocp = self.ocp
+        if self._prepared is None:
+            return self.backend.solve(x, ocp.initial_guess(x), None)
+        guess, lam, self.plan_age = self._prepared
+        self._prepared = None
+        backend_feedback = getattr(self.backend, "feedback", None)
+        if backend_feedback is not None:
+            return backend_feedback(x)
+        guess = guess.copy()
+        guess[ocp.layout.x_index(0)] = x
+        return self.backend.solve(x, guess, lam)
 
     def diagnose(self, x: np.ndarray, sol: Solution) -> dict[str, Any]:
         """The solver's status, the slack and the three most relaxed rows of the plan, and the
@@ -186,7 +229,12 @@ class Controller:
         return out
 
     def step(self, x: np.ndarray) -> StepInfo:
-        """Compute the input to apply over the next sampling period from the measured state."""
+        """Compute the input to apply over the next sampling period from the measured state
+        (the feedback of the sample :meth:`prepare` prepared; prepared now if it was not)."""
+        if self._prepared is None and np.isnan(self._prep_time):
+            self.prepare()  # not called after the last input: prepare now
+        prep_time, self._prep_time = self._prep_time, float("nan")
+        start = time.perf_counter()
         ocp = self.ocp
         margin = self.margin.observe(x)
         if margin is not None:
@@ -194,8 +242,7 @@ class Controller:
         if self.estimator is not None:
             ocp.set_parameters(theta=self.estimator.observe(x))
         tau = None if self.guide is None else self.guide.update(x)
-        guess, lam = self._guess(x)
-        sol = self.backend.solve(x, guess, lam)
+        sol = self._solve(x)
         u = ocp.layout.unpack(sol.w)[1][0]
         solved = (sol.success or sol.softened) and bool(np.all(np.isfinite(u)))
         if solved:
@@ -211,9 +258,10 @@ class Controller:
             softened=sol.softened and solved,
             slack=sol.max_slack,
             reference_time=np.nan if tau is None else tau,
+            prep_time=prep_time,
         )
         if info.success:
-            self._applied(x, info)
+            self._applied(x, info, start)
             return info
         info.diagnosis = self.diagnose(x, sol)
         if not solved:
@@ -227,11 +275,13 @@ class Controller:
                 }
             if not np.all(np.isfinite(info.u)):
                 info.u = np.clip(ocp.u_hold, ocp.u_lower, ocp.u_upper)
-        self._applied(x, info)
+        self._applied(x, info, start)
         return info
 
-    def _applied(self, x: np.ndarray, info: StepInfo) -> None:
-        """The input decided at the measured state x: what the next prediction starts from."""
+    def _applied(self, x: np.ndarray, info: StepInfo, start: float) -> None:
+        """The input decided at the measured state x (what the next prediction starts from),
+        ``start`` the time the measurement came."""
+        info.feedback_time = time.perf_counter() - start
         self.margin.applied(x, info.u)
         if self.estimator is not None:
             self.estimator.applied(x, info.u)

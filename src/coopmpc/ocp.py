@@ -888,10 +888,12 @@ class OptimalControlProblem:
         )
         return self.layout.pack(X, U)
 
-    def shifted_guess(self, w: np.ndarray, x0: np.ndarray) -> np.ndarray:
-        """Warm start: the previous plan shifted by one interval, the last input repeated."""
+    def shifted_guess(self, w: np.ndarray, x0: np.ndarray | None) -> np.ndarray:
+        """Warm start: the previous plan shifted by one interval, the last input repeated; its
+        first state x0 (None: the plan's own prediction of it)."""
         X, U = self.layout.unpack(w)
         U = np.vstack([U[1:], U[-1:]])
         X = np.vstack([X[1:], np.array(self.F(X[-1], U[-1], self.situation.theta)[0]).T])
-        X[0] = x0
+        if x0 is not None:
+            X[0] = x0
         return self.layout.pack(X, U)

@@ -3,7 +3,9 @@
 Arrays (K = 1 + S * record recorded points, S samples, N agents, B collision bodies,
 Z obstacles, C state constraint rows, T torque rows):
 ``t`` (K), ``x`` (K, nx), ``object_pose`` (K, 6), ``object_velocity`` (K, 6), ``q`` (K, n),
-``ee_pose`` (K, N, 6), ``t_sample`` (S), ``u`` (S, nu), ``solve_time`` (S),
+``ee_pose`` (K, N, 6), ``t_sample`` (S), ``u`` (S, nu), ``solve_time`` (S), ``prep_time``
+and ``feedback_time`` (S: the controller's preparation before the measurement, and its time
+from the measurement to the input, the latency; NaN where nothing was prepared),
 ``solver_status`` (S), ``fallback`` (S, the controller braked), ``softened`` (S, the plan
 needed slack), ``slack`` (S, its largest slack relative to the bound), ``reference_time`` (S, the guide's
 reference time tau the cost tracked from; NaN without a guide), ``estimate`` and
@@ -65,6 +67,8 @@ PER_SAMPLE = (
     "reference_time",
     "estimate",
     "estimate_std",
+    "prep_time",
+    "feedback_time",
     "iterations",
     "x_des",
     "u_lower",
@@ -81,6 +85,8 @@ ADDED = {
     "reference_time": lambda S, K: np.full(S, np.nan),
     "estimate": lambda S, K: np.zeros((S, 0)),
     "estimate_std": lambda S, K: np.zeros((S, 0)),
+    "prep_time": lambda S, K: np.full(S, np.nan),  # not recorded before the two phases were
+    "feedback_time": lambda S, K: np.full(S, np.nan),
     "link_points": lambda S, K: np.zeros((K, 0, 3)),  # no link drawn
 }
 

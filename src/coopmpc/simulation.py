@@ -331,6 +331,8 @@ class _Recorder:
             "t_sample": np.array([s[0] for s in self.samples[:S]], float),
             "u": np.array([i.u for i in infos], float).reshape(-1, sys_.nu),
             "solve_time": np.array([i.solve_time for i in infos], float),
+            "prep_time": np.array([i.prep_time for i in infos], float),
+            "feedback_time": np.array([i.feedback_time for i in infos], float),
             "solver_status": np.array([i.status for i in infos], dtype=str),
             "fallback": np.array([i.fallback for i in infos], bool),
             "softened": np.array([i.softened for i in infos], bool),
@@ -525,6 +527,7 @@ def _run(
                 rec.x.extend(xs)
                 x = xs[-1]
                 interrupts.check()
+                controller.prepare()  # the next sample's preparation, before its measurement
                 if progress is not None:
                     err = float(np.linalg.norm(x[: system.m] - ocp.x_des[: system.m]))
                     progress(Progress(k + 1, steps, t + h, info, err, controller))

@@ -50,6 +50,10 @@ class Metrics:
     wall_time: float
     samples: int
     notes: list[str] = field(default_factory=list)
+    #: medians of the controller's preparation (before the measurement; NaN if it prepares
+    #: nothing) and of its feedback (from the measurement to the input: the latency)
+    prep_time_median: float = float("nan")
+    feedback_time_median: float = float("nan")
     #: the load estimator's relative mass error when the object is half way to its goal, and at
     #: the end (NaN: no estimator, or its mass not estimated)
     mass_estimate_error_half_way: float = float("nan")
@@ -155,6 +159,12 @@ def time_to_converge(
     return float(result.t[outside[-1] + 1]) if len(outside) else float(result.t[0])
 
 
+def _median(values: np.ndarray) -> float:
+    """The median of the finite values (NaN if none)."""
+    finite = values[np.isfinite(values)]
+    return float(np.median(finite)) if len(finite) else float("nan")
+
+
 def compute_metrics(result: Result) -> Metrics:
     """Audit a result: errors, convergence, clearances, singularity margins, bounds, solver."""
     meta = result.meta
@@ -219,6 +229,8 @@ def compute_metrics(result: Result) -> Metrics:
         solve_time_median=float(np.median(st)) if len(st) else float("nan"),
         solve_time_p95=float(np.percentile(st, 95)) if len(st) else float("nan"),
         solve_time_max=float(np.max(st)) if len(st) else float("nan"),
+        prep_time_median=_median(result.prep_time),
+        feedback_time_median=_median(result.feedback_time),
         wall_time=float(meta.get("wall_time", float("nan"))),
         samples=len(st),
         notes=notes,
@@ -293,6 +305,17 @@ def metrics_rows(m: Metrics) -> list[tuple[str, str]]:
             "solve time median / p95 / max",
             f"{1e3 * m.solve_time_median:.1f} / {1e3 * m.solve_time_p95:.1f} / "
             f"{1e3 * m.solve_time_max:.1f} ms",
+        ),
+        *(
+            [
+                (
+                    "preparation / feedback median",
+                    f"{1e3 * m.prep_time_median:.2f} / {1e3 * m.feedback_time_median:.2f} ms "
+                    "(before the measurement / from the measurement to the input)",
+                )
+            ]
+            if np.isfinite(m.prep_time_median)
+            else []
         ),
         ("samples, wall time", f"{m.samples}, {m.wall_time:.1f} s"),
         *(

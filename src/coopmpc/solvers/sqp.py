@@ -517,6 +517,8 @@ class RtiBackend(_SqpBase):
         self._rescue: Backend | None = None  # the rescue back-end, once a sample needed it
         self.last_feedback_time = float("nan")
         self.last_preparation_time = float("nan")
+        self._guess: np.ndarray | None = None  # the warm start of the prepared sample
+        self._prepared: tuple | None = None  # (w, p, g, A, grad) of its linearisation
 
     def prebuild(self) -> Backend | None:
         """Build now what is otherwise built at the first sample that needs it: the IPOPT rescue
@@ -554,27 +556,56 @@ class RtiBackend(_SqpBase):
         return sol
 
     def solve(self, x0: np.ndarray, w_guess: np.ndarray, lam_guess: np.ndarray | None) -> Solution:
-        """One SQP step; the very first call, and a sample whose hard QP is infeasible, are
-        solved to convergence."""
+        """One SQP step from the warm start as it is given; the very first call, and a sample
+        whose hard QP is infeasible, are solved to convergence. :meth:`prepare` then
+        :meth:`feedback`."""
+        self.prepare(w_guess, lam_guess)
+        return self.feedback(x0)
+
+    def prepare(self, w_guess: np.ndarray, lam_guess: np.ndarray | None = None) -> None:
+        """The preparation phase: linearise at the warm start (the last plan shifted one
+        interval, its first state the plan's prediction), before the measurement is known.
+        The rows ``x_0 - x(t_i)`` are linear and wait for :meth:`feedback`."""
         start = time.perf_counter()
+        w = np.array(w_guess, float)
+        self._prepared = None
+        if self.initialised:  # the first call converges fully, from the measured state
+            self.gn.refresh()
+            p = self.ocp.parameters(w[self.ocp.layout.x_index(0)])
+            g, A, grad = self.gn.lin(w, p)
+            self._prepared = (w, p, np.array(g).ravel(), A, grad)
+        self._guess = w
+        self.last_preparation_time = time.perf_counter() - start
+
+    def feedback(self, x0: np.ndarray) -> Solution:
+        """The feedback phase, once the measurement x0 is known: the QP with it (the softened
+        OCP if that is infeasible), the first-interval check and its corrections. Everything
+        the measurement does not change was prepared by :meth:`prepare`; a situation changed
+        since (the goal, the load, the obstacles: the parameters other than x0, not the
+        bounds) is linearised anew here."""
+        prep = time.perf_counter()  # the feedback's start
+        start = prep - self.last_preparation_time  # the sample's, preparation included
+        if self._guess is None:
+            raise RuntimeError("rti: feedback() before prepare()")
+        w_guess, self._guess = self._guess, None
         if not self.initialised:
             sol = self.converge(x0, np.array(w_guess, float), start)
             self.initialised = sol.success
+            self.last_feedback_time = time.perf_counter() - prep
             return sol
         gn, ocp, opt = self.gn, self.ocp, self.options
-        gn.refresh()
-        w = np.array(w_guess, float)
         p = ocp.parameters(x0)
-        # preparation: linearise at the shifted guess (independent of the new measurement but
-        # for the rows x_0 - x(t_i), which are linear and updated in the feedback phase)
-        g, A, grad = gn.lin(w, p)
-        g = np.array(g).ravel()
-        prep = time.perf_counter()
-        # feedback: the QP with the measured state; the softened QP if the hard one fails
+        nx = ocp.system.nx
+        w, p_prep, g, A, grad = self._prepared
+        if not np.array_equal(p[nx:], p_prep[nx:]):  # the situation changed since the preparation
+            gn.refresh()
+            g, A, grad = gn.lin(w, p)
+            g = np.array(g).ravel()
+        g = g.copy()
+        # the QP with the measured state; the softened QP if the hard one fails
         g[gn.x0_rows] = w[ocp.layout.x_index(0)] - x0
         qp = gn.step(w, g, A, grad)
-        done = time.perf_counter()
-        self.last_preparation_time, self.last_feedback_time = prep - start, done - prep
+        self.last_feedback_time = time.perf_counter() - prep
         if not qp.ok and ocp.soft is not None:
             return self.softened(x0, w_guess, start, prep)
         steps = 1
