@@ -54,7 +54,9 @@ def test_a_sweep_compiles_each_function_once(cache):
     after_first = None
     for changes in sweep_cases():
         problem = coopmpc.build(base.with_changes(changes))
-        result = coopmpc.simulate(problem, solver="rti", duration=0.2, solver_options={"compile": True})
+        # waiting for the compiler: the first case's 0.2 s would end before it (the files counted)
+        options = {"compile": True, "wait_for_compiler": True}
+        result = coopmpc.simulate(problem, solver="rti", duration=0.2, solver_options=options)
         assert result.complete and not result.fallback.any(), result.solver_status
         files = sorted(p.name for p in tmp_path.iterdir())
         if after_first is None:

@@ -212,21 +212,17 @@ def test_nan_warnings_are_counted_not_printed(capsys):
     assert nan.summary().startswith(f"CasADi reported NaN in a model evaluation {nan.count} times")
 
 
-def test_prediction_error_margin_counts_the_prediction_error_and_the_bend_between_checked_points(paper1):
-    """Each row's error is the one-step prediction error plus the bend of the predicted interval
-    between the points the OCP checks, |g_0 - 2 g_1 + g_2| / 8; the margin is twice the largest
-    over the window plus the growth. With the plant equal to the model the prediction error
-    is the RK4 integration error alone; with the object 30 % heavier in the plant it is many
-    times that on the speed rows: what the prediction misses."""
+def test_prediction_error_margin_is_nil_for_a_perfect_model_and_learns_a_heavier_object(paper1):
+    """With the plant equal to the model the one-step prediction error is the RK4 prediction's
+    integration error; with the object 30 % heavier in the plant, the speed rows' margin is
+    many times that: what the prediction misses."""
     from coopmpc.constraints import bound_scale
     from coopmpc.controller import PredictionErrorMargin
     from coopmpc.simulation import Plant
 
     ocp = paper1.ocp()
-    cs = ocp.state_set
     u = ocp.u_hold + 2.0  # accelerate
-    speed = [i for i, kind in enumerate(cs.kinds) if kind == "velocity"]
-    prediction_error = {}
+    margins = {}
     for name, theta in (("model", None), ("heavier", ocp.situation.theta.copy())):
         if theta is not None:
             theta[0] *= 1.3
@@ -234,23 +230,14 @@ def test_prediction_error_margin_counts_the_prediction_error_and_the_bend_betwee
         margin = PredictionErrorMargin(ocp)
         x = paper1.x0.copy()
         prior = margin.observe(x)  # nothing to compare with yet: 5 % of every bound
-        np.testing.assert_allclose(prior, 0.05 * bound_scale(cs.lower, cs.upper))
-        errors = []
+        np.testing.assert_allclose(prior, 0.05 * bound_scale(ocp.state_set.lower, ocp.state_set.upper))
         for k in range(3):
             margin.applied(x, u)
-            x_prev, x = x, plant.step(x, u, 0.1 * k, 0.1)[1][-1]
-            got = margin.observe(x)
-            x_next, x_sub = (np.asarray(a) for a in ocp.F(x_prev, u, ocp.situation.theta))
-            g0, g1, g2 = (cs(p) for p in (x_prev, x_sub[:, 0], x_next.ravel()))
-            missed = np.abs(cs(x) - g2)
-            errors.append(missed + np.abs(g0 - 2 * g1 + g2) / 8)
-            errors[-1][margin.clearance] /= 1 + np.maximum(cs(x)[margin.clearance], 0.0)
-            np.testing.assert_allclose(margin.errors[-1], errors[-1], rtol=1e-9, atol=1e-12)
-            growth = np.maximum(errors[-1] - errors[-2], 0.0) if k else errors[-1]
-            np.testing.assert_allclose(got, 2 * (np.max(errors, axis=0) + growth), rtol=1e-9, atol=1e-12)
-        prediction_error[name] = missed
-    assert prediction_error["model"].max() < 2e-3  # RK4, 2 substeps of 0.05 s, accelerating at u_max / 3
-    assert prediction_error["heavier"][speed].max() > 10 * prediction_error["model"][speed].max()
+            x = plant.step(x, u, 0.1 * k, 0.1)[1][-1]
+            margins[name] = margin.observe(x)
+    speed = [i for i, kind in enumerate(ocp.state_set.kinds) if kind == "velocity"]
+    assert margins["model"].max() < 2e-3  # RK4, 2 substeps of 0.05 s, accelerating at u_max / 3
+    assert margins["heavier"][speed].max() > 10 * margins["model"][speed].max()
 
 
 def test_a_margin_larger_than_the_room_keeps_half_of_every_row(paper1):

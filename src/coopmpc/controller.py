@@ -75,18 +75,10 @@ class PredictionErrorMargin:
     Before the first comparison (the first sample) the margin is ``initial`` of each
     row's bound size: nothing is known yet of the model's error, and the first input,
     from rest and at full acceleration, is where a wrong load shows most. With a perfect
-    model the prediction error is the RK4 integration error alone (1e-3 of a speed bound at
-    most on paper-1, accelerating hard).
-
-    Between the points the OCP checks (the RK4 substeps, h / substeps apart) the plant's
-    curve can pass beyond the straight line through them, for a parabola by
-    ``|g''| d^2 / 8`` over a step d. Each row's error therefore also counts the bend of the
-    last interval's prediction, ``|g_0 - 2 g_1 + g_2| / 8`` over consecutive checked points
-    (on random paper-2 scenes an elbow's speed peaked beyond the points checked either side
-    and crossed its bound by 0.045 %; on paper-1 and paper-2 accelerating hard the plant's
-    curve left the straight line by up to 1.5 times the bend, which the factor covers).
-    An empirical bound from data, not a guarantee: a mismatch that grows faster than the
-    margin learns can still cross a bound (the slacks then keep the OCP solvable).
+    model e is the prediction's RK4 integration error alone (1e-3 of a speed bound at most
+    on paper-1, accelerating hard), and little changes. An empirical bound from data, not
+    a guarantee: a mismatch that grows faster than the margin learns can still cross a
+    bound (the slacks then keep the OCP solvable).
     """
 
     def __init__(
@@ -107,15 +99,11 @@ class PredictionErrorMargin:
             return self.initial * bound_scale(cs.lower, cs.upper)
         x_prev, u_prev = self.last
         s, cs = ocp.situation, ocp.current_state_set
-        x_pred, x_sub = (np.array(a) for a in ocp.F(x_prev, u_prev, s.theta))
+        x_pred = np.array(ocp.F(x_prev, u_prev, s.theta)[0]).ravel()
         env = obstacle_env(s.obstacle_center, s.obstacle_shape)
         g = cs(x, env)
-        checked = np.array([cs(p, env) for p in (x_prev, *x_sub.T, x_pred.ravel())])
-        e = np.abs(g - checked[-1])
-        bend = np.zeros_like(e)  # between the checked points (none with one RK4 substep)
-        if len(checked) > 2:
-            bend = np.max(np.abs(checked[:-2] - 2 * checked[1:-1] + checked[2:]), axis=0) / 8
-        e = (e + bend) / np.where(self.clearance, 1.0 + np.maximum(g, 0.0), 1.0)
+        e = np.abs(g - cs(x_pred, env))
+        e[self.clearance] /= 1.0 + np.maximum(g[self.clearance], 0.0)
         if not np.all(np.isfinite(e)):
             return None
         growth = np.maximum(e - self.errors[-1], 0.0) if self.errors else e
