@@ -163,36 +163,47 @@ class Controller:
         :meth:`~coopmpc.ocp.OptimalControlProblem.set_parameters`)."""
         self.ocp.set_parameters(**values)
 
+    def _warm_start(self, x0: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, int] | None:
+        """The last plan shifted to the next sample, with its multipliers and its age then: its
+        first state x0, or the plan's own prediction of it (None). None if there is no plan,
+        or it is older than the horizon (the cold start then needs the measurement)."""
+        ocp = self.ocp
+        if self.plan is None or self.plan_age + 2 > ocp.N:
+            return None
+        age = self.plan_age + 1
+        guess = self.plan
+        for _ in range(age):
+            guess = ocp.shifted_guess(guess, x0)
+        return guess, (self.lam if age == 1 else None), age
+
     def prepare(self) -> None:
         """The next sample's preparation, which needs no measurement: the warm start (the last
         plan shifted one interval, its first state the plan's prediction) and, for a back-end
-        with a preparation phase (``rti``: the linearisation there), that phase. Call it after
-        applying the input; :meth:`step` then does only the feedback, and calls it itself if
-        it was not called. Without a plan (the start; a plan older than the horizon) there is
-        nothing to prepare: the cold start needs the measurement."""
+        with a preparation phase (``rti``: the linearisation there), that phase. A loop of your
+        own calls it after applying the input; :meth:`step` then does only the feedback.
+        Without it, :meth:`step` does both after the measurement, with the measured state as
+        the first state of the warm start (what :func:`coopmpc.simulate` does: see
+        docs/solvers.md for why)."""
         start = time.perf_counter()
-        ocp = self.ocp
-        self._prepared = None
-        if self.plan is not None and self.plan_age + 2 <= ocp.N:
-            age = self.plan_age + 1
-            guess = self.plan
-            for _ in range(age):
-                guess = ocp.shifted_guess(guess, None)
-            lam = self.lam if age == 1 else None
+        self._prepared = self._warm_start(None)
+        if self._prepared is not None:
             backend_prepare = getattr(self.backend, "prepare", None)
             if backend_prepare is not None:
-                backend_prepare(guess, lam)
-            self._prepared = (guess, lam, age)
+                backend_prepare(*self._prepared[:2])
         self._prep_time = time.perf_counter() - start
 
     def _solve(self, x: np.ndarray) -> Solution:
-        """The feedback of the prepared sample at the measured state x (the cold start from x
-        if nothing could be prepared)."""
+        """The feedback of the prepared sample at the measured state x; unprepared, the solve
+        from the warm start with x as its first state (the cold start from x without a plan)."""
         ocp = self.ocp
-        if self._prepared is None:
-            return self.backend.solve(x, ocp.initial_guess(x), None)
-        guess, lam, self.plan_age = self._prepared
-        self._prepared = None
+        prepared, self._prepared = self._prepared, None
+        if prepared is None:
+            start = self._warm_start(x)
+            if start is None:
+                return self.backend.solve(x, ocp.initial_guess(x), None)
+            guess, lam, self.plan_age = start
+            return self.backend.solve(x, guess, lam)
+        guess, lam, self.plan_age = prepared
         backend_feedback = getattr(self.backend, "feedback", None)
         if backend_feedback is not None:
             return backend_feedback(x)
@@ -218,9 +229,7 @@ class Controller:
 
     def step(self, x: np.ndarray) -> StepInfo:
         """Compute the input to apply over the next sampling period from the measured state
-        (the feedback of the sample :meth:`prepare` prepared; prepared now if it was not)."""
-        if self._prepared is None and np.isnan(self._prep_time):
-            self.prepare()  # not called after the last input: prepare now
+        (the feedback of the sample :meth:`prepare` prepared, if it was)."""
         prep_time, self._prep_time = self._prep_time, float("nan")
         start = time.perf_counter()
         ocp = self.ocp

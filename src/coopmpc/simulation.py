@@ -527,7 +527,6 @@ def _run(
                 rec.x.extend(xs)
                 x = xs[-1]
                 interrupts.check()
-                controller.prepare()  # the next sample's preparation, before its measurement
                 if progress is not None:
                     err = float(np.linalg.norm(x[: system.m] - ocp.x_des[: system.m]))
                     progress(Progress(k + 1, steps, t + h, info, err, controller))

@@ -306,16 +306,17 @@ def metrics_rows(m: Metrics) -> list[tuple[str, str]]:
             f"{1e3 * m.solve_time_median:.1f} / {1e3 * m.solve_time_p95:.1f} / "
             f"{1e3 * m.solve_time_max:.1f} ms",
         ),
-        *(
-            [
-                (
-                    "preparation / feedback median",
-                    f"{1e3 * m.prep_time_median:.2f} / {1e3 * m.feedback_time_median:.2f} ms "
-                    "(before the measurement / from the measurement to the input)",
-                )
-            ]
+        (
+            (
+                "preparation / feedback median",
+                f"{1e3 * m.prep_time_median:.2f} / {1e3 * m.feedback_time_median:.2f} ms "
+                "(before the measurement / from the measurement to the input)",
+            )
             if np.isfinite(m.prep_time_median)
-            else []
+            else (
+                "feedback median",
+                f"{1e3 * m.feedback_time_median:.2f} ms (from the measurement to the input)",
+            )
         ),
         ("samples, wall time", f"{m.samples}, {m.wall_time:.1f} s"),
         *(
