@@ -84,7 +84,7 @@ import threading
 import time
 import uuid
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -426,6 +426,24 @@ class BackgroundCompile:
         if self.result is None and self._built is not None:
             self.ready()
         return self.function(*args, **kwargs)
+
+
+def still_compiling(functions: Iterable[object]) -> bool:
+    """Whether any of these functions is a :class:`BackgroundCompile` whose compiler has not
+    finished (loading the libraries of those that have)."""
+    return any(isinstance(f, BackgroundCompile) and f.ready() is None for f in functions)
+
+
+def wait_for_compiler(functions: Iterable[object]) -> None:
+    """Wait for the compilers of these functions (those compiled in the background)."""
+    for f in functions:
+        if isinstance(f, BackgroundCompile):
+            f.wait()
+
+
+def resolved(f: ca.Function | BackgroundCompile) -> ca.Function:
+    """The CasADi function to use now: a background compile's current one, or ``f`` itself."""
+    return f.function if isinstance(f, BackgroundCompile) else f
 
 
 def compile_function_later(

@@ -18,7 +18,13 @@ import casadi as ca
 import numpy as np
 from pydantic import ConfigDict, model_validator
 
-from coopmpc.codegen import BackgroundCompile, compile_function, compile_function_later
+from coopmpc.codegen import (
+    compile_function,
+    compile_function_later,
+    resolved,
+    still_compiling,
+    wait_for_compiler,
+)
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.solvers import BackendOptions, Solution, judged, register
 
@@ -117,34 +123,35 @@ class NlpsolBackend:
         nlp = ocp.transcribe(ca.MX)[0] if ocp.soft is None else ocp.soft_nlp(ca.MX)
         solver = ca.nlpsol("ocp", self.plugin, nlp, self.options)
         self._nlp = nlp
-        self._pending: dict[str, BackgroundCompile] = {}
+        #: the compiled oracles (some perhaps still compiling), and whether the solver runs
+        #: in CasADi's virtual machine until they are ready
+        self._oracles: dict[str, Any] = {}
+        self._on_vm = False
         if compile_code:  # nlpsol's function cache, prepopulated with the compiled oracles
             build = compile_function if checked.wait_for_compiler else compile_function_later
-            oracles = {name: build(solver.get_function(name)) for name in self.oracles}
-            self._pending = {n: f for n, f in oracles.items() if isinstance(f, BackgroundCompile)}
-            if not self._pending:
-                solver = self._with_cache(oracles)
+            self._oracles = {name: build(solver.get_function(name)) for name in self.oracles}
+            self._on_vm = still_compiling(self._oracles.values())
+            if not self._on_vm:
+                solver = self._with_cache()
         self.solver = solver
-        self._oracles = oracles if compile_code else {}
         self.options["compile"] = compile_code
 
-    def _with_cache(self, oracles: dict[str, ca.Function]) -> ca.Function:
-        """The nlpsol with its function cache prepopulated with the (compiled) oracles."""
+    def _with_cache(self) -> ca.Function:
+        """The nlpsol with its function cache prepopulated with the compiled oracles."""
         options = {k: v for k, v in self.options.items() if k != "compile"}  # compile: ours, reported
-        return ca.nlpsol("ocp", self.plugin, self._nlp, {**options, "cache": oracles})
+        cache = {name: resolved(f) for name, f in self._oracles.items()}
+        return ca.nlpsol("ocp", self.plugin, self._nlp, {**options, "cache": cache})
 
     def compiling(self) -> bool:
         """Whether the solver still runs in CasADi's virtual machine while its oracles are
-        compiled; once they are, the solver is rebuilt on them (at the next solve)."""
-        if self._pending and all(f.ready() is not None for f in self._pending.values()):
-            self.solver = self._with_cache({n: getattr(f, "function", f) for n, f in self._oracles.items()})
-            self._pending = {}
-        return bool(self._pending)
+        compiled; once they are, the solver is rebuilt on them (here, so at the next solve)."""
+        if self._on_vm and not still_compiling(self._oracles.values()):
+            self.solver, self._on_vm = self._with_cache(), False
+        return self._on_vm
 
     def wait_for_compiler(self) -> None:
         """Wait for the oracles compiled in the background (and take them)."""
-        for f in self._pending.values():
-            f.wait()
+        wait_for_compiler(self._oracles.values())
         self.compiling()
 
     def plugin_options(self, ocp: OptimalControlProblem) -> dict[str, Any]:

@@ -51,7 +51,7 @@ import casadi as ca
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from coopmpc.codegen import BackgroundCompile, compile_function, compile_function_later
+from coopmpc.codegen import compile_function, compile_function_later, still_compiling, wait_for_compiler
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.solvers import Backend, BackendOptions, Solution, judged, register
 
@@ -343,13 +343,11 @@ class _SqpBase:
 
     def compiling(self) -> bool:
         """Whether a function still runs in CasADi's virtual machine while it is compiled."""
-        return any(isinstance(f, BackgroundCompile) and f.ready() is None for f in (self.gn.lin, self.gn.res))
+        return still_compiling((self.gn.lin, self.gn.res))
 
     def wait_for_compiler(self) -> None:
         """Wait for the functions compiled in the background."""
-        for f in (self.gn.lin, self.gn.res):
-            if isinstance(f, BackgroundCompile):
-                f.wait()
+        wait_for_compiler((self.gn.lin, self.gn.res))
 
     def merit_violation(self, g: np.ndarray, mu: float, elastic: bool) -> float:
         """The violation term of the l1 merit function: ``mu |violation|_1``, with the state rows
@@ -518,7 +516,7 @@ class RtiBackend(_SqpBase):
         self.last_feedback_time = float("nan")
         self.last_preparation_time = float("nan")
         self._guess: np.ndarray | None = None  # the warm start of the prepared sample
-        self._prepared: tuple | None = None  # (w, p, g, A, grad) of its linearisation
+        self._prepared: tuple | None = None  # (w, p, g, A, grad, the OCP's version) of its linearisation
 
     def prebuild(self) -> Backend | None:
         """Build now what is otherwise built at the first sample that needs it: the IPOPT rescue
@@ -573,7 +571,7 @@ class RtiBackend(_SqpBase):
             self.gn.refresh()
             p = self.ocp.parameters(w[self.ocp.layout.x_index(0)])
             g, A, grad = self.gn.lin(w, p)
-            self._prepared = (w, p, np.array(g).ravel(), A, grad)
+            self._prepared = (w, p, np.array(g).ravel(), A, grad, self.ocp.version)
         self._guess = w
         self.last_preparation_time = time.perf_counter() - start
 
@@ -594,14 +592,18 @@ class RtiBackend(_SqpBase):
             self.last_feedback_time = time.perf_counter() - prep
             return sol
         gn, ocp, opt = self.gn, self.ocp, self.options
-        p = ocp.parameters(x0)
         nx = ocp.system.nx
-        w, p_prep, g, A, grad = self._prepared
-        if not np.array_equal(p[nx:], p_prep[nx:]):  # the situation changed since the preparation
-            gn.refresh()
-            g, A, grad = gn.lin(w, p)
-            g = np.array(g).ravel()
-        g = g.copy()
+        w, p, g, A, grad, version = self._prepared
+        self._prepared = None
+        p = p.copy()
+        p[:nx] = x0
+        if ocp.version != version:  # the situation changed since the preparation
+            gn.refresh()  # the bounds in force now (an error margin changes them every sample)
+            p_now = ocp.parameters(x0)
+            if not np.array_equal(p_now, p):  # and the parameters, not the bounds alone
+                p = p_now
+                g, A, grad = gn.lin(w, p)
+                g = np.array(g).ravel()
         # the QP with the measured state; the softened QP if the hard one fails
         g[gn.x0_rows] = w[ocp.layout.x_index(0)] - x0
         qp = gn.step(w, g, A, grad)
