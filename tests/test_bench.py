@@ -38,3 +38,12 @@ def test_table_has_every_column():
     }
     text = format_table([row])
     assert all(c in text.splitlines()[0] for c, _ in COLUMNS)
+
+
+def test_qp_variants_give_a_row_per_qp_solver_of_sqp_and_rti_only():
+    from coopmpc.bench import run_benchmark
+
+    rows = run_benchmark(["paper-1"], ["ipopt", "rti"], duration=0.3, qps=["daqp", "hpipm"])
+    assert [(r["solver"], r["qp"]) for r in rows] == [("ipopt", "-"), ("rti", "daqp"), ("rti", "hpipm")]
+    assert all(r["fallbacks"] == 0 and r["violations"] == 0 for r in rows)
+    assert all(r["speed-up"].endswith("x") for r in rows)  # each against the one ipopt row

@@ -307,3 +307,24 @@ def test_a_function_compiled_later_runs_in_the_vm_until_its_library_is_ready(tmp
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-12, atol=1e-12)
     again = compile_function_later(make_function(), cache_dir=tmp_path)
     assert not isinstance(again, BackgroundCompile) and again.class_name() == "External"
+
+
+def test_numpy_call_gives_the_functions_outputs(tmp_path: Path) -> None:
+    """Through the buffers: vectors flat, matrices dense (structural zeros as zeros), new arrays
+    at every call, in the VM and compiled alike."""
+    x, y = ca.SX.sym("x", 3), ca.SX.sym("y", 2)
+    out = ca.vertcat(ca.sin(x) * y[0], y[1])
+    fn = ca.Function("np_call", [x, y], [out, ca.jacobian(out, x), ca.sumsqr(x)])
+    rng = np.random.default_rng(1)
+    for f in (fn, codegen.compile_function(fn, cache_dir=tmp_path)):
+        call = codegen.NumpyCall(f)
+        for _ in range(2):
+            a, b = rng.standard_normal(3), rng.standard_normal(2)
+            got = call(a, b)
+            want = [np.array(v) for v in f(a, b)]
+            np.testing.assert_allclose(got[0], want[0].ravel(), rtol=1e-14)
+            np.testing.assert_allclose(got[1], want[1], rtol=1e-14)
+            assert got[1].shape == (4, 3) and got[1][3].tolist() == [0.0, 0.0, 0.0]
+            np.testing.assert_allclose(got[2], want[2].ravel(), rtol=1e-14)
+            again = call(a, b)
+            assert again[0] is not got[0]

@@ -164,6 +164,30 @@ def test_set_parameters_changes_bounds_and_weights_and_rejects_unknown_names():
         ocp.set_parameters(u_max=[1.0])
 
 
+def test_a_state_margin_alone_moves_the_bounds_as_a_full_update_does():
+    """The error margin changes at every sample and takes a short path (the state rows' bounds
+    only): it must give what the full update of the situation gives."""
+    from dataclasses import replace
+
+    quick, full = case("paper-1").ocp(), case("paper-1").ocp()
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        margin = rng.uniform(0.0, 2.0, len(quick.state_set.names))  # beyond the cap in places
+        version = quick.version
+        quick.set_parameters(state_margin=margin)
+        s = full.situation
+        full.set_situation(replace(s, state_margin=margin, limits=replace(s.limits)))  # new limits: all anew
+        assert quick.version == version + 1
+        np.testing.assert_array_equal(quick.lbg, full.lbg)
+        np.testing.assert_array_equal(quick.ubg, full.ubg)
+        np.testing.assert_array_equal(quick.parameters(quick.x_des), full.parameters(full.x_des))
+        for a, b in zip(quick.interval_bounds(0.01), full.interval_bounds(0.01), strict=True):
+            np.testing.assert_array_equal(a, b)
+    rows = [k for k, n in enumerate(quick.state_set.names) if n.endswith("speed bound")]
+    _, hi = quick.interval_bounds(0.0)
+    assert np.all(hi[rows] >= 0.5 - 1e-12)  # a speed bound of 1 keeps half its room at most
+
+
 def test_moving_obstacles_are_predicted_along_the_horizon():
     """The first interval's rows (what rti checks) meet the obstacle where it will be then."""
     sc = Case(coopmpc.load_scenario("paper-1").with_changes({"obstacles.0.velocity": [0.3, -0.2, 0.0]}))

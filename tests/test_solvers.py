@@ -38,10 +38,19 @@ def test_all_back_ends_are_registered():
     assert {"ipopt", "fatrop", "sqp", "rti"} <= set(BACKENDS)
 
 
-@pytest.mark.parametrize("name", ["fatrop", "sqp", "rti"])
-def test_back_end_reaches_the_ipopt_solution(problem, name):
+@pytest.mark.parametrize(
+    "name, options",
+    [
+        ("fatrop", {}),
+        ("sqp", {"qp": "daqp"}),
+        ("sqp", {"qp": "hpipm"}),
+        ("rti", {"qp": "daqp"}),
+        ("rti", {"qp": "hpipm"}),
+    ],
+)
+def test_back_end_reaches_the_ipopt_solution(problem, name, options):
     sc, ocp, x0, reference = problem
-    sol = make_backend(name, ocp).solve(x0, ocp.initial_guess(x0), None)  # rti: first call converges
+    sol = make_backend(name, ocp, options).solve(x0, ocp.initial_guess(x0), None)  # rti: first call converges
     assert sol.success, sol.status
     assert abs(sol.objective - reference.objective) <= 1e-6 * abs(reference.objective)
     np.testing.assert_allclose(sol.w, reference.w, atol=1e-4)
@@ -137,7 +146,7 @@ def test_missing_compiler_warns_and_still_solves(monkeypatch, tmp_path):
 
 def test_qp_errors_are_reported_not_raised(problem, monkeypatch):
     sc, ocp, x0, reference = problem
-    sqp = make_backend("sqp", ocp)
+    sqp = make_backend("sqp", ocp, {"qp": "hpipm"})
 
     def broken(**kwargs):
         raise RuntimeError("Error in Function::call for 'ocp_qp' [HpipmInterface]")
@@ -146,6 +155,22 @@ def test_qp_errors_are_reported_not_raised(problem, monkeypatch):
     monkeypatch.setattr(sqp.gn, "soft_qp", broken)
     sol = sqp.solve(x0, ocp.initial_guess(x0), None)
     assert not sol.success and "QP error" in sol.status
+
+
+def test_a_failed_dense_qp_is_reported_with_daqps_status(problem, monkeypatch):
+    """DAQP returns its exit flag instead of raising: the step fails with its meaning."""
+    sc, ocp, x0, reference = problem
+    sqp = make_backend("sqp", ocp, {"qp": "daqp"})
+    real_solve = sqp.gn.dense.solve
+
+    def cycling(*args):
+        d, lam_g, lam_x, _, _ = real_solve(*args)
+        return d, lam_g, lam_x, -2, "cycling"
+
+    monkeypatch.setattr(sqp.gn.dense, "solve", cycling)
+    monkeypatch.setattr(ocp, "soft", None)  # no elastic mode to go on with
+    sol = sqp.solve(x0, ocp.initial_guess(x0), None)
+    assert not sol.success and sol.status == "QP failed: cycling"
 
 
 def test_sqp_converges_where_the_gauss_newton_steps_alone_stall():
@@ -167,5 +192,5 @@ def test_sqp_converges_where_the_gauss_newton_steps_alone_stall():
     assert reference.success and sol.success, sol.status
     assert sol.iterations > 1  # not a trivial warm start
     assert abs(sol.objective - reference.objective) <= 1e-6 * abs(reference.objective)
-    g, A, grad = sqp.gn.lin(sol.w, ocp.parameters(x1))
-    assert sqp.gn.violation(np.array(g).ravel()) < sqp.options["tol_violation"]
+    g, A, grad = sqp.gn.linearise(sol.w, ocp.parameters(x1))
+    assert sqp.gn.violation(g) < sqp.options["tol_violation"]

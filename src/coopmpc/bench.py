@@ -30,6 +30,7 @@ COLUMNS = (
     ("plant", "{}"),
     ("estimator", "{}"),
     ("solver", "{}"),
+    ("qp", "{}"),
     ("median ms", "{:.1f}"),
     ("p95 ms", "{:.1f}"),
     ("max ms", "{:.1f}"),
@@ -88,6 +89,9 @@ def _com_shifted(scenario: Scenario, distance: float) -> list[float]:
 #: The solver option of every benchmark run: times are measured on the compiled code.
 WAIT = {"wait_for_compiler": True}
 
+#: The back-ends with a QP solver to choose (``--qp``).
+QP_BACKENDS = ("sqp", "rti")
+
 #: The named plant perturbations of ``coopmpc bench --plant``.
 PERTURBATIONS = ("nominal", "mass+30", "mass-30", "com", "noise", "push")
 
@@ -102,6 +106,7 @@ def run_benchmark(
     plants: list[str] | None = None,
     softness: list[bool] | None = None,
     estimators: list[bool] | None = None,
+    qps: list[str] | None = None,
 ) -> list[dict]:
     """Run every (scenario, collision formulation, situation, plant, solver); one row each.
 
@@ -112,6 +117,8 @@ def run_benchmark(
     ``softness``: True softens the state constraints (``controller.soft_constraints``), False
     keeps them hard; None keeps the scenario's. ``estimators``: True runs the load estimator
     (``controller.estimator`` with its defaults unless the scenario sets one), False none.
+    ``qps``: the QP solvers of ``sqp`` and ``rti`` (their option ``qp``: ``daqp``, ``hpipm``,
+    ``auto``), one row each; None keeps ``auto``.
     """
     rows = []
     for name in scenarios:
@@ -137,12 +144,29 @@ def run_benchmark(
             constraints = "soft" if sc.controller.soft_constraints else "hard"
             estimator = "on" if sc.controller.estimator is not None else "off"
             for solver in solvers:
-                label = "-".join(
-                    (name, sc.controller.collision, situation, constraints, plant, f"est{estimator}", solver)
-                )
-                out = out_dir / label if out_dir else None
-                row = _measure(problem, name, sc.controller.collision, situation, solver, duration, out)
-                rows.append({**row, "plant": plant, "constraints": constraints, "estimator": estimator})
+                for qp in (qps or [None]) if solver in QP_BACKENDS else [None]:
+                    parts = (
+                        name,
+                        sc.controller.collision,
+                        situation,
+                        constraints,
+                        plant,
+                        f"est{estimator}",
+                        solver,
+                    )
+                    label = "-".join(parts + ((qp,) if qp else ()))
+                    out = out_dir / label if out_dir else None
+                    options = {**WAIT, "qp": qp} if qp else WAIT
+                    row = _measure(
+                        problem, name, sc.controller.collision, situation, solver, duration, out, options
+                    )
+                    extra = {
+                        "plant": plant,
+                        "constraints": constraints,
+                        "estimator": estimator,
+                        "qp": qp or "-",
+                    }
+                    rows.append({**row, **extra})
     for row in rows:
         ref = [
             r
@@ -165,10 +189,11 @@ def _measure(
     solver: str,
     duration: float | None,
     out: Path | None,
+    options: dict[str, object] = WAIT,
 ) -> dict:
-    """One closed loop and its row of the table."""
-    # measured on the compiled code: wait for the compiler where the cache misses
-    result = simulate(problem, solver=solver, duration=duration, out_dir=out, solver_options=WAIT)
+    """One closed loop and its row of the table (measured on the compiled code: ``options``
+    wait for the compiler where the cache misses)."""
+    result = simulate(problem, solver=solver, duration=duration, out_dir=out, solver_options=options)
     m = compute_metrics(result)
     sim_time = len(result.t_sample) * problem.config.h
     loop_wall = result.meta["wall_time"] - result.meta["build_time"]
@@ -229,6 +254,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         ),
         ("--constraints", ["soft", "hard"], "state constraints softened by slacks or hard (default: soft)"),
         ("--estimator", ["off", "on"], "the load estimator off or on (default: the scenario's)"),
+        ("--qp", ["auto", "daqp", "hpipm"], "the QP solvers of sqp and rti, one row each (default: auto)"),
     )
     for flag, choices, text in variants:
         dest = "parametric" if flag == "--situation" else flag[2:]
@@ -272,6 +298,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         args.plant,
         softness,
         estimators,
+        args.qp,
     )
     print(format_table(rows))
     if args.json:

@@ -90,6 +90,7 @@ from pathlib import Path
 from typing import Literal
 
 import casadi as ca
+import numpy as np
 
 from coopmpc.files import PENDING, write_text_atomic
 
@@ -444,6 +445,59 @@ def wait_for_compiler(functions: Iterable[object]) -> None:
 def resolved(f: ca.Function | BackgroundCompile) -> ca.Function:
     """The CasADi function to use now: a background compile's current one, or ``f`` itself."""
     return f.function if isinstance(f, BackgroundCompile) else f
+
+
+class NumpyCall:
+    """A CasADi function (or a :class:`BackgroundCompile`) evaluated on NumPy arrays through
+    its input and output buffers (:meth:`casadi.Function.buffer`): no conversion to and from
+    DM, which costs more than the evaluation itself for a linearisation of a few thousand
+    nonzeros (0.49 ms to densify paper-1's constraint Jacobian from a DM, 8 us from its
+    buffer). Called with the function's inputs as arrays; returns its outputs as new arrays,
+    the column vectors flat and the matrices dense."""
+
+    def __init__(self, f: ca.Function | BackgroundCompile) -> None:
+        self.f = f
+        self._fn: ca.Function | None = None
+
+    def __getstate__(self) -> dict:
+        return {"f": self.f}  # the buffers are made again at the first call
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["f"])
+
+    def _setup(self, fn: ca.Function) -> None:
+        self._buffer, self._eval = fn.buffer()
+        self._out = [np.zeros(fn.sparsity_out(i).nnz()) for i in range(fn.n_out())]
+        for i, out in enumerate(self._out):
+            self._buffer.set_res(i, memoryview(out))
+        self._dense = []
+        for i in range(fn.n_out()):
+            sp = fn.sparsity_out(i)
+            rows, cols = sp.get_triplet()
+            matrix = sp.size2() > 1
+            self._dense.append((sp.shape, np.array(rows, int), np.array(cols, int)) if matrix else None)
+        self._fn = fn
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        if isinstance(self.f, BackgroundCompile):
+            self.f.ready()  # the compiled library once the compiler has finished
+        fn = resolved(self.f)
+        if fn is not self._fn:
+            self._setup(fn)
+        held = [np.ascontiguousarray(a, dtype=float) for a in args]  # alive through the call
+        for i, a in enumerate(held):
+            self._buffer.set_arg(i, memoryview(a))
+        self._eval()
+        outs = []
+        for out, dense in zip(self._out, self._dense, strict=True):
+            if dense is None:
+                outs.append(out.copy())
+            else:
+                shape, rows, cols = dense
+                full = np.zeros(shape)
+                full[rows, cols] = out
+                outs.append(full)
+        return outs
 
 
 def compile_function_later(

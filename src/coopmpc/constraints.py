@@ -33,6 +33,7 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
+from coopmpc.codegen import NumpyCall
 from coopmpc.geometry import contact_function_maximum
 from coopmpc.system import CALL_DERIVATIVES, System
 
@@ -151,9 +152,12 @@ class ConstraintSet:
     kinds: list[str]
     env0: np.ndarray  # the obstacles the set was built with (for calls without an env)
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_numeric", NumpyCall(self.function))
+
     def __call__(self, x: np.ndarray, env: np.ndarray | None = None) -> np.ndarray:
         """g at one state (numeric), the obstacles ``env`` (default: as built)."""
-        return np.array(self.function(x, self.env0 if env is None else env)).ravel()
+        return self._numeric(x, self.env0 if env is None else env)[0]
 
     def tightened(self, backoff: float) -> tuple[np.ndarray, np.ndarray]:
         """Bounds moved inwards by ``backoff * |bound|`` (by ``backoff`` for a zero bound, such

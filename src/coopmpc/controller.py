@@ -22,7 +22,6 @@ parameters and bounds); the warm start is kept.
 from __future__ import annotations
 
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -85,7 +84,9 @@ class PredictionErrorMargin:
         self, ocp: OptimalControlProblem, factor: float = 2.0, window: int = 50, initial: float = 0.05
     ) -> None:
         self.ocp, self.factor, self.initial = ocp, factor, initial
-        self.errors: deque[np.ndarray] = deque(maxlen=window)
+        self.window = window
+        self.errors: np.ndarray | None = None  # the last ``window`` errors, a ring (window, rows)
+        self.count = 0  # errors observed so far
         self.last: tuple[np.ndarray, np.ndarray] | None = None
         self.clearance = np.array([k in COLLISION_KINDS for k in ocp.state_set.kinds], bool)
 
@@ -97,22 +98,40 @@ class PredictionErrorMargin:
         if self.last is None:  # the prior: a share of every bound
             cs = ocp.current_state_set
             return self.initial * bound_scale(cs.lower, cs.upper)
+        s, cs = ocp.situation, ocp.current_state_set
+        held, env, g_pred = self._predicted
+        if any(
+            a is not b for a, b in zip(held, (s.theta, cs, s.obstacle_center, s.obstacle_shape), strict=True)
+        ):
+            _, env, g_pred = self._prediction()  # the load, the bounds or the obstacles changed since
+        g = cs(x, env)
+        e = np.abs(g - g_pred)
+        e[self.clearance] /= 1.0 + np.maximum(g[self.clearance], 0.0)
+        if not np.all(np.isfinite(e)):
+            return None
+        if self.errors is None:
+            self.errors = np.zeros((self.window, len(e)))
+        growth = np.maximum(e - self.errors[(self.count - 1) % self.window], 0.0) if self.count else e
+        self.errors[self.count % self.window] = e
+        self.count += 1
+        return self.factor * (self.errors[: min(self.count, self.window)].max(axis=0) + growth)
+
+    def applied(self, x: np.ndarray, u: np.ndarray) -> None:
+        """The input decided at the measured state x (what the next prediction starts from);
+        the prediction is made now, after the input, not when the next measurement waits."""
+        self.last = (np.array(x, float), np.array(u, float))
+        if self.factor:
+            self._predicted = self._prediction()
+
+    def _prediction(self) -> tuple[tuple, np.ndarray, np.ndarray]:
+        """g(F(x_{i-1}, u_{i-1})) with the load, the bounds and the obstacles in force, and
+        what it was made with (those entries of the situation, the obstacles' env)."""
+        ocp = self.ocp
         x_prev, u_prev = self.last
         s, cs = ocp.situation, ocp.current_state_set
         x_pred = np.array(ocp.F(x_prev, u_prev, s.theta)[0]).ravel()
         env = obstacle_env(s.obstacle_center, s.obstacle_shape)
-        g = cs(x, env)
-        e = np.abs(g - cs(x_pred, env))
-        e[self.clearance] /= 1.0 + np.maximum(g[self.clearance], 0.0)
-        if not np.all(np.isfinite(e)):
-            return None
-        growth = np.maximum(e - self.errors[-1], 0.0) if self.errors else e
-        self.errors.append(e)
-        return self.factor * (np.max(self.errors, axis=0) + growth)
-
-    def applied(self, x: np.ndarray, u: np.ndarray) -> None:
-        """The input decided at the measured state x (what the next prediction starts from)."""
-        self.last = (np.array(x, float), np.array(u, float))
+        return (s.theta, cs, s.obstacle_center, s.obstacle_shape), env, cs(x_pred, env)
 
 
 class Controller:
@@ -240,7 +259,7 @@ class Controller:
             ocp.set_parameters(theta=self.estimator.observe(x))
         tau = None if self.guide is None else self.guide.update(x)
         sol = self._solve(x)
-        u = ocp.layout.unpack(sol.w)[1][0]
+        u = sol.w[ocp.layout.u_index(0)]
         solved = (sol.success or sol.softened) and bool(np.all(np.isfinite(u)))
         if solved:
             self.plan, self.lam, self.plan_age = sol.w, sol.lam_g, 0

@@ -48,6 +48,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from coopmpc.codegen import NumpyCall, compile_function, compile_function_later
 from coopmpc.object import OBJECT_PARAMETERS
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.system import POSE_COORDS
@@ -89,11 +90,21 @@ class LoadEstimator:
     posteriori problem): the model is
     nonlinear in the mass (the mass matrix is inverted), and the first samples move the
     estimate far from where the prior linearised it; one linearisation then left the
-    filter overconfident (errors of six standard deviations on paper-1)."""
+    filter overconfident (errors of six standard deviations on paper-1).
+
+    ``compile``: the filter's one-step prediction and its Jacobian compiled to C (as the
+    back-ends compile theirs; in the background unless ``wait_for_compiler``): in CasADi's
+    virtual machine its three evaluations per sample made the feedback 5-10 ms."""
 
     ITERATIONS = 3
 
-    def __init__(self, ocp: OptimalControlProblem, settings: EstimatorSettings | None = None) -> None:
+    def __init__(
+        self,
+        ocp: OptimalControlProblem,
+        settings: EstimatorSettings | None = None,
+        compile: bool = False,
+        wait_for_compiler: bool = False,
+    ) -> None:
         settings = settings or EstimatorSettings()
         self.ocp, self.settings = ocp, settings
         system = ocp.system
@@ -122,9 +133,12 @@ class LoadEstimator:
         x, u, th = ca.SX.sym("x", nx), ca.SX.sym("u", system.nu), ca.SX.sym("theta", len(theta0))
         x_next = ocp.F(x, u, th)[0]
         jac_theta = ca.jacobian(x_next, th)[:, self.index.tolist()]
-        self._predict = ca.Function(
+        predict = ca.Function(
             "load_estimator_prediction", [x, u, th], [x_next, ca.horzcat(ca.jacobian(x_next, x), jac_theta)]
         )
+        if compile:  # the filter in CasADi's virtual machine until it is built, unless waited for
+            predict = (compile_function if wait_for_compiler else compile_function_later)(predict)
+        self._predict = NumpyCall(predict)
         self.x: np.ndarray | None = None  # the filtered state
         self.min_mass = 1e-3 * float(system.theta_nominal[0])  # the estimate never goes below
         self._u: np.ndarray | None = None  # the input applied since
@@ -160,8 +174,8 @@ class LoadEstimator:
         for j in range(self.ITERATIONS):  # relinearised at the updated estimate of [x_k; pi]
             theta[self.index] = zeta[nx:]
             theta[0] = max(theta[0], self.min_mass)
-            pred, H = (np.asarray(a) for a in self._predict(zeta[:nx], self._u, theta))
-            e = y - pred.ravel() - H @ (prior - zeta)
+            pred, H = self._predict(zeta[:nx], self._u, theta)
+            e = y - pred - H @ (prior - zeta)
             if not (np.all(np.isfinite(e)) and np.all(np.isfinite(H))):
                 return self.theta.copy()  # a model evaluated where it is singular: keep the estimate
             PHt = P @ H.T

@@ -42,7 +42,7 @@ compiles the situation in as constants instead (one compile per situation).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Literal
 
 import casadi as ca
@@ -383,6 +383,16 @@ def _same(a: object, b: object) -> bool:
     return bool(np.array_equal(a, b))
 
 
+def _only_margin_changed(previous: Situation, situation: Situation) -> bool:
+    """Whether a new situation differs from the last in its ``state_margin`` at most (every
+    other entry the same object, as :func:`dataclasses.replace` keeps them)."""
+    return all(
+        getattr(previous, f.name) is getattr(situation, f.name)
+        for f in fields(Situation)
+        if f.name != "state_margin"
+    )
+
+
 class ParameterLayout:
     """Where each runtime parameter sits in p (see the module docstring)."""
 
@@ -457,6 +467,8 @@ class OptimalControlProblem:
             [config.barrier and k in COLLISION_KINDS for k in self.state_set.kinds], bool
         )
         self._blocks: dict[int, list[RowBlock]] = {}  # _stage_blocks, per stage (the structure)
+        self._sources: dict[str, np.ndarray] | None = None  # _bound_sources (the structure)
+        self._tightened: dict[float, tuple] = {}  # _state_bounds: per backoff, for the bounds in force
         self.soft = SoftConstraints(self) if config.soft else None
         self.params = ParameterLayout(nx, nu, N, len(obstacle_names), self.soft.n if self.soft else 0)
         self.reference: tuple[np.ndarray, np.ndarray] | None = None  # see set_reference
@@ -473,6 +485,12 @@ class OptimalControlProblem:
         """Take a new situation: goal, weights, load, obstacles and bounds (no rebuild)."""
         system, cfg = self.system, self.config
         previous = getattr(self, "situation", None)
+        if previous is not None and _only_margin_changed(previous, situation):
+            # the error margin of every sample: the state rows' bounds move, nothing else
+            self.situation = situation
+            self.version += 1
+            self.lbg, self.ubg = self._bounds()
+            return
         changed = [
             k
             for k in _COMPILED_IN
@@ -788,37 +806,75 @@ class OptimalControlProblem:
         and by the situation's ``state_margin`` (absolute, capped by
         :func:`~coopmpc.constraints.margin_cap`)."""
         cs = self.current_state_set
-        lo, hi = cs.tightened(backoff)
+        held = self._tightened.get(backoff)
+        if held is None or held[0] is not cs:  # per bounds in force (they change rarely)
+            held = (cs, *cs.tightened(backoff), margin_cap(cs.lower, cs.upper))
+            self._tightened[backoff] = held
+        _, lo, hi, cap = held
         margin = self.situation.state_margin
         if margin is not None:
-            margin = np.minimum(np.maximum(margin, 0.0), margin_cap(cs.lower, cs.upper))
-            lo, hi = lo + margin, hi - margin
-        return lo, hi
+            margin = np.minimum(np.maximum(margin, 0.0), cap)
+            return lo + margin, hi - margin
+        return lo.copy(), hi.copy()
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """(lbg, ubg) of the transcription's rows for the current situation."""
+        """(lbg, ubg) of the transcription's rows for the current situation (vectorised over
+        :meth:`_bound_sources`: a margin changes them at every sample)."""
         s = self.situation
+        src = self._bound_sources()
         s_lo, s_hi = self._state_bounds(s.limits.backoff)
-        barrier = self._barrier
+        lo, hi = src["lower"].copy(), src["upper"].copy()
+        rows, index = src["state_rows"], src["state_index"]
+        lo[rows], hi[rows] = s_lo[index], s_hi[index]
+        # the barrier rows over the fraction j / substeps of the interval: gamma_j h(x_k) below
+        lo[src["barrier_rows"]] *= 1 - (1 - s.gamma) ** src["barrier_share"]
+        rows = src["torque_rows"]
+        lo[rows], hi[rows] = self.torque_lower[src["torque_index"]], self.torque_upper[src["torque_index"]]
+        return lo, hi
+
+    def _bound_sources(self) -> dict[str, np.ndarray]:
+        """Where each transcription row takes its bounds from (the structure, built once): the
+        state rows' entries of the state set (``state_rows``, ``state_index``), the barrier
+        rows' substep fractions j / substeps, the torque rows' entries, and the fixed bounds of
+        the others (the gaps and the initial state at zero, the terminal set below alpha)."""
+        if self._sources is not None:
+            return self._sources
         substeps = self.config.rk_substeps
-        lows, highs = [], []
+        state_rows, state_index, barrier_rows, barrier_share, torque_rows, torque_index = (
+            [] for _ in range(6)
+        )
+        lower, upper, start = [], [], 0
         for k in range(self.N):
             for block in self._stage_blocks(k):
                 size = len(block.names)
-                if block.tag == "zero":
-                    lo, hi = np.zeros(size), np.zeros(size)
-                elif block.tag == "node":
-                    lo, hi = s_lo[~barrier], s_hi[~barrier]
+                rows = list(range(start, start + size))
+                lo, hi = np.zeros(size), np.zeros(size)
+                if block.tag in ("node", "barrier"):
+                    state_rows += rows
+                    state_index += block.state_rows
+                    if block.tag == "barrier":
+                        barrier_rows += rows
+                        barrier_share += [block.j / substeps] * size
                 elif block.tag == "torque":
-                    lo, hi = self.torque_lower, self.torque_upper
-                elif block.tag == "barrier":
-                    gamma_j = 1 - (1 - s.gamma) ** (block.j / substeps)
-                    lo, hi = gamma_j * s_lo[barrier], s_hi[barrier]
-                else:  # terminal set
+                    torque_rows += rows
+                    torque_index += range(size)
+                elif block.tag == "terminal":
                     lo, hi = np.array([-np.inf]), np.array([self.config.terminal_alpha])
-                lows.append(lo)
-                highs.append(hi)
-        return np.concatenate(lows), np.concatenate(highs)
+                lower.append(lo)
+                upper.append(hi)
+                start += size
+        as_int = {"dtype": int}
+        self._sources = {
+            "lower": np.concatenate(lower),
+            "upper": np.concatenate(upper),
+            "state_rows": np.array(state_rows, **as_int),
+            "state_index": np.array(state_index, **as_int),
+            "barrier_rows": np.array(barrier_rows, **as_int),
+            "barrier_share": np.array(barrier_share, float),
+            "torque_rows": np.array(torque_rows, **as_int),
+            "torque_index": np.array(torque_index, **as_int),
+        }
+        return self._sources
 
     def _update_bounds(self) -> None:
         """The numbers that follow the situation: every bound, and the parameters but x0."""

@@ -33,7 +33,7 @@ from coopmpc.estimation import LoadEstimator
 from coopmpc.guide import Guide, GuideContext, planned
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.result import Result
-from coopmpc.solvers import compiling, make_backend
+from coopmpc.solvers import BackendOptions, compiling, make_backend
 from coopmpc.system import System
 
 if TYPE_CHECKING:
@@ -444,8 +444,14 @@ def _run(
         log.info("planning the guide's way to the goal (%s)", problem.guide.planner)
         reference = planned(context, problem.x0)
     ocp = problem.ocp()
-    backend = make_backend(solver, ocp, problem.options_for(solver, solver_options), problem.time_limit)
-    estimator = None if problem.estimator is None else LoadEstimator(ocp, problem.estimator)
+    options = problem.options_for(solver, solver_options)
+    backend = make_backend(solver, ocp, options, problem.time_limit)
+    estimator = None
+    if problem.estimator is not None:  # its filter compiled as the back-end's functions are
+        compiled = BackendOptions.model_validate(
+            {k: options[k] for k in ("compile", "wait_for_compiler") if k in options}
+        )
+        estimator = LoadEstimator(ocp, problem.estimator, compiled.compile, compiled.wait_for_compiler)
     guide = None if reference is None else Guide(context, ocp, reference, paced=True)
     controller = Controller(ocp, backend, problem.error_margin, estimator, guide)
     interrupts.check()  # a signal CasADi swallowed while building (an nlpsol's set-up) stops here

@@ -51,9 +51,20 @@ import casadi as ca
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from coopmpc.codegen import compile_function, compile_function_later, still_compiling, wait_for_compiler
+from coopmpc.codegen import (
+    NumpyCall,
+    compile_function,
+    compile_function_later,
+    still_compiling,
+    wait_for_compiler,
+)
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.solvers import Backend, BackendOptions, Solution, judged, register
+from coopmpc.solvers.condensing import CondensedQP
+
+#: ``qp: auto`` condenses (DAQP) up to this many inputs over the horizon (N nu), measured:
+#: docs/solvers.md, "The QP solver"
+DENSE_QP_MAX_INPUTS = 80
 
 
 class HpipmOptions(BaseModel):
@@ -106,6 +117,12 @@ class SqpOptions(BackendOptions):
         "(interior point, built at the first such sample) or sqp (elastic SQP, softened_max_iter)",
     )
     regularization: float = Field(1e-6, ge=0, description="added to the QP Hessian")
+    qp: Literal["auto", "daqp", "hpipm"] = Field(
+        "auto",
+        description="the QP solver: daqp (the QP condensed onto the inputs, DAQP's dual active set with "
+        "a hot start), hpipm (the stage-wise QP, HPIPM's Riccati interior point) or auto (daqp up to "
+        f"{DENSE_QP_MAX_INPUTS} inputs over the horizon, hpipm above; the softened QP is always HPIPM's)",
+    )
     regularization_max: float = Field(1e4, gt=0, description="sqp: Levenberg-Marquardt bound")
     hpipm: HpipmOptions = HpipmOptions()
 
@@ -157,11 +174,23 @@ class GaussNewtonQP:
             build = compile_function if options["wait_for_compiler"] else compile_function_later
             lin, res = build(lin), build(res)  # two compilers at once when both are missing
         self.lin, self.res = lin, res
+        self._lin_np, self._res_np = NumpyCall(lin), NumpyCall(res)
+        N, nx, nu = ocp.N, ocp.system.nx, ocp.system.nu
+        qp_solver = options["qp"]
+        if qp_solver == "auto":
+            qp_solver = "daqp" if N * nu <= DENSE_QP_MAX_INPUTS else "hpipm"
+        self.qp_solver = qp_solver
+        self.x0_rows = slice(nx, 2 * nx)  # g = [gap_0, x_0 - x(t_i), ...]
+        self.dense = (
+            CondensedQP(ocp.layout, np.array(ocp.equality), self.x0_rows) if qp_solver == "daqp" else None
+        )
         self.eye = ca.DM.eye(ocp.layout.nw)
         self._version = self._cost_version = -1
         self.refresh()
         _, A, _ = lin(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des))
-        N, nx, nu = ocp.N, ocp.system.nx, ocp.system.nu
+        self.A_sparsity = A.sparsity()
+        rows, cols = self.A_sparsity.get_triplet()
+        self._A_rows, self._A_cols = np.array(rows, int), np.array(cols, int)
         qp_opts = {
             "N": N,
             "nx": [nx] * (N + 1),
@@ -175,7 +204,6 @@ class GaussNewtonQP:
             self.qp(
                 h=self.H, g=np.zeros(ocp.layout.nw), a=A, lba=self.lbg, uba=self.ubg, lbx=ocp.lbw, ubx=ocp.ubw
             )
-        self.x0_rows = slice(nx, 2 * nx)  # g = [gap_0, x_0 - x(t_i), ...]
         self.not_x0 = np.ones(ocp.layout.nw, bool)  # the entries of w other than x_0
         self.not_x0[ocp.layout.x_index(0)] = False
         self.soft_qp = None
@@ -211,6 +239,7 @@ class GaussNewtonQP:
             # the Hessian of the quadratic cost; P is only semidefinite (zero on the redundant q
             # block of x_N): regularised in :meth:`hessian` (the sum keeps the stage-wise sparsity)
             self.H_cost = ocp.cost_hessian(ocp.parameters(ocp.x_des))
+            self.H_cost_dense = np.array(self.H_cost.full())
             self.H = self.hessian(self.regularization)
             self._cost_version = ocp.cost_version
         self.lbg, self.ubg = ocp.lbg, ocp.ubg
@@ -244,7 +273,13 @@ class GaussNewtonQP:
         return float(np.sum(_excess(g, self.lbg, self.ubg)))
 
     def kkt_residual(
-        self, w: np.ndarray, g: np.ndarray, A: ca.DM, grad: ca.DM, lam_g: np.ndarray, lam_x: np.ndarray
+        self,
+        w: np.ndarray,
+        g: np.ndarray,
+        A: np.ndarray | ca.DM,
+        grad: np.ndarray,
+        lam_g: np.ndarray,
+        lam_x: np.ndarray,
     ) -> float:
         """Stationarity and complementarity of (w, lam_g, lam_x), relative to the cost gradient.
 
@@ -252,8 +287,8 @@ class GaussNewtonQP:
         signs: negative multipliers on lower bounds), both over ``max(1, |grad J|)``, with the
         initial-state rows carried by the multipliers of x_0's bounds, as in the QP.
         """
-        grad = np.array(grad).ravel()
-        stationarity = grad + np.array(A.T @ ca.DM(lam_g)).ravel() + lam_x
+        At_lam = A.T @ lam_g if isinstance(A, np.ndarray) else np.array(A.T @ ca.DM(lam_g)).ravel()
+        stationarity = grad + At_lam + lam_x
         free = self.not_x0
         lam = np.concatenate([lam_g, lam_x[free]])
         dist = np.concatenate(
@@ -267,22 +302,52 @@ class GaussNewtonQP:
         scale = max(1.0, float(np.max(np.abs(grad), initial=0.0)))
         return float(max(np.max(np.abs(stationarity), initial=0.0), np.max(comp, initial=0.0))) / scale
 
+    def linearise(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray | ca.DM, np.ndarray]:
+        """(g, A, grad J) at (w, p), g and grad J as arrays; A dense in NumPy for the condensed
+        QP, a DM for HPIPM's."""
+        if self.dense is not None:
+            g, A, grad = self._lin_np(w, p)
+            return g, A, grad
+        g, A, grad = self.lin(w, p)
+        return np.array(g).ravel(), A, np.array(grad).ravel()
+
+    def residuals(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+        """(g, J, the first interval's path constraints run from x(t_i)) at (w, p)."""
+        g, J, first = self._res_np(w, p)
+        return g, float(J[0]), first
+
+    def prepare_step(self, w: np.ndarray, g: np.ndarray, A: np.ndarray | ca.DM, grad: np.ndarray) -> None:
+        """What of a step from this linearisation needs no measurement: for DAQP, condensing
+        (:meth:`step` from the same linearisation then only solves); nothing for HPIPM."""
+        if self.dense is not None:
+            self.dense.condense(w, g, A, grad, self.H_cost_dense, self.regularization)
+
     def step(
         self,
         w: np.ndarray,
         g: np.ndarray,
-        A: ca.DM,
-        grad: ca.DM,
-        H: ca.DM | None = None,
+        A: np.ndarray | ca.DM,
+        grad: np.ndarray,
+        regularization: float | None = None,
         soft: bool = False,
     ) -> QpStep:
-        """QP step d from w (linearised as g, A, grad; Hessian H, default :attr:`H`); with
-        ``soft`` the softened QP (the state rows relaxed by slacks, penalised by the OCP's
-        weights; the slacks in the result)."""
+        """QP step d from w (linearised as g, A, grad by :meth:`linearise`; the Hessian
+        ``H_cost + regularization I``, default :attr:`regularization`); with ``soft`` the
+        softened QP (the state rows relaxed by slacks, penalised by the OCP's weights; the
+        slacks in the result), which is always HPIPM's."""
         ocp = self.ocp
-        H = self.H if H is None else H
-        if not (np.all(np.isfinite(g)) and np.all(np.isfinite(np.array(grad)))):
+        reg = self.regularization if regularization is None else regularization
+        if not (np.all(np.isfinite(g)) and np.all(np.isfinite(grad))):
             return QpStep.failed(w, len(g), "non-finite linearisation")
+        if self.dense is not None and not soft:
+            if not self.dense.condense(w, g, A, grad, self.H_cost_dense, reg):
+                return QpStep.failed(w, len(g), "non-finite linearisation")
+            e = -g[self.x0_rows]  # the rows x_0 - x(t_i): the measurement's offset
+            d, lam_g, lam_x, flag, status = self.dense.solve(w, e, self.lbg, self.ubg, ocp.lbw, ocp.ubw)
+            return QpStep(d, lam_g, lam_x, flag > 0 and bool(np.all(np.isfinite(d))), status)
+        if not isinstance(A, ca.DM):  # the condensed QP's linearisation, for the softened QP
+            A = ca.DM(self.A_sparsity, A[self._A_rows, self._A_cols])
+        H = self.H if regularization is None else self.hessian(reg)
         lba, uba = self.lbg - g, self.ubg - g
         lbx, ubx = ocp.lbw - w, ocp.ubw - w
         # the initial state as a bound on x_0 (HPIPM's own form) rather than as constraint rows
@@ -293,7 +358,7 @@ class GaussNewtonQP:
         if soft:
             sc = ocp.soft
             qp, H, A = self.soft_qp, self.soft_hessian(H), self.soft_matrix(A)
-            grad_qp = sc.embed(np.array(grad).ravel(), np.full(sc.n, ocp.situation.slack_weight))
+            grad_qp = sc.embed(grad, np.full(sc.n, ocp.situation.slack_weight))
             lbx, ubx = sc.embed(lbx), sc.embed(ubx, np.full(sc.n, np.inf))
         try:
             sol = qp(h=H, g=grad_qp, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
@@ -423,8 +488,7 @@ class _SqpBase:
         J = float(ocp.objective(w, p))  # the cost at the current iterate, kept from the line search
         g_new, feasible = None, False
         for _ in range(max_iter or opt["max_iter"]):
-            g, A, grad = gn.lin(w, p)
-            g = np.array(g).ravel()
+            g, A, grad = gn.linearise(w, p)
             if (
                 qps
                 and not elastic
@@ -433,11 +497,11 @@ class _SqpBase:
             ):
                 status = "converged"
                 break
-            qp = gn.step(w, g, A, grad, gn.hessian(reg), soft=elastic)
+            qp = gn.step(w, g, A, grad, reg, soft=elastic)
             qps += 1
             if not qp.ok and not elastic and ocp.soft is not None:
                 elastic = True
-                qp = gn.step(w, g, A, grad, gn.hessian(reg), soft=True)
+                qp = gn.step(w, g, A, grad, reg, soft=True)
                 qps += 1
             if not qp.ok:
                 return Solution(
@@ -448,18 +512,17 @@ class _SqpBase:
             phi0 = J + self.merit_violation(g, mu, elastic)
             # the merit's predicted change along d: the QP removes the linearised violation, but
             # for the slacks it keeps (elastic mode)
-            slope = float(np.dot(np.array(grad).ravel(), d)) - self.merit_violation(g, mu, elastic)
+            slope = float(np.dot(grad, d)) - self.merit_violation(g, mu, elastic)
             if elastic:
                 slope += ocp.situation.slack_weight * float(np.sum(qp.slack))
             alpha = 1.0
             while True:
-                g_new, J_new, _ = gn.res(w + alpha * d, p)
-                g_new = np.array(g_new).ravel()
-                phi = float(J_new) + self.merit_violation(g_new, mu, elastic)
+                g_new, J_new, _ = gn.residuals(w + alpha * d, p)
+                phi = J_new + self.merit_violation(g_new, mu, elastic)
                 if phi <= phi0 + 1e-4 * alpha * min(slope, 0.0) or alpha < 1e-4:
                     break
                 alpha *= 0.5
-            w, J = w + alpha * d, float(J_new)
+            w, J = w + alpha * d, J_new
             reg = (
                 max(reg / 10, opt["regularization"])
                 if alpha == 1.0
@@ -570,8 +633,9 @@ class RtiBackend(_SqpBase):
         if self.initialised:  # the first call converges fully, from the measured state
             self.gn.refresh()
             p = self.ocp.parameters(w[self.ocp.layout.x_index(0)])
-            g, A, grad = self.gn.lin(w, p)
-            self._prepared = (w, p, np.array(g).ravel(), A, grad, self.ocp.version)
+            g, A, grad = self.gn.linearise(w, p)
+            self.gn.prepare_step(w, g, A, grad)
+            self._prepared = (w, p, g, A, grad, self.ocp.version)
         self._guess = w
         self.last_preparation_time = time.perf_counter() - start
 
@@ -602,8 +666,7 @@ class RtiBackend(_SqpBase):
             p_now = ocp.parameters(x0)
             if not np.array_equal(p_now, p):  # and the parameters, not the bounds alone
                 p = p_now
-                g, A, grad = gn.lin(w, p)
-                g = np.array(g).ravel()
+                g, A, grad = gn.linearise(w, p)
         # the QP with the measured state; the softened QP if the hard one fails
         g[gn.x0_rows] = w[ocp.layout.x_index(0)] - x0
         qp = gn.step(w, g, A, grad)
@@ -613,14 +676,12 @@ class RtiBackend(_SqpBase):
         steps = 1
         while qp.ok:
             w = w + qp.d
-            g_new, J, c = gn.res(w, p)
-            g_new = np.array(g_new).ravel()
-            viol_first = _violation(np.array(c).ravel(), gn.first_lower, gn.first_upper)
+            g_new, J, c = gn.residuals(w, p)
+            viol_first = _violation(c, gn.first_lower, gn.first_upper)
             if steps > opt["max_corrections"] or viol_first == 0.0:
                 break
             # the first interval, which the plant runs next, is inadmissible on the model: correct
-            g, A, grad = gn.lin(w, p)
-            g = np.array(g).ravel()
+            g, A, grad = gn.linearise(w, p)
             qp = gn.step(w, g, A, grad)
             if not qp.ok and ocp.soft is not None:
                 return self.softened(x0, w_guess, start, prep)
@@ -641,5 +702,5 @@ class RtiBackend(_SqpBase):
         if viol > opt["violation_tol"] or viol_first > 0.0:
             elapsed = time.perf_counter() - start
             status = f"iterate violates constraints by {viol:.2e} (first interval {viol_first:.2e})"
-            return Solution(w, qp.lam_g, False, status, steps, elapsed, float(J))
-        return self.outcome(w, qp.lam_g, True, status, steps, start, float(J), None)
+            return Solution(w, qp.lam_g, False, status, steps, elapsed, J)
+        return self.outcome(w, qp.lam_g, True, status, steps, start, J, None)

@@ -1,0 +1,179 @@
+"""The condensed (dense) QP of a Gauss-Newton step, solved by DAQP with a hot start.
+
+The stage-wise QP of :class:`~coopmpc.solvers.sqp.GaussNewtonQP` is, for a step d from w,
+
+    min 1/2 d' H d + grad' d   s.t.  g_E + A_E d = 0  (the gaps and the initial-state rows),
+                                     lbg_I - g_I <= A_I d <= ubg_I - g_I,  lbw - w <= d <= ubw - w.
+
+Condensing eliminates the states: ordered ``[x_0 rows, gap_0, ..., gap_{N-1}]`` against the
+states ``[x_0, ..., x_N]``, the equality rows' state block L = A_E,x is lower triangular
+with a unit diagonal (a gap ``x_{k+1} - F(x_k, u_k)`` has the identity on x_{k+1}), so
+
+    d_x = L^-1 (-A_E,u d_u + [e; -g_gaps]),   e = x(t_i) - x_0 (the measurement's offset),
+
+and d = Z d_u + z_0 + Z_e e. The dense QP in the N nu inputs d_u,
+
+    min 1/2 d_u' (Z' H Z) d_u + (f_0 + F_e e)' d_u
+    s.t. lbg_I - g_I - o_0 - O_e e <= (A_I Z) d_u <= ubg_I - g_I - o_0 - O_e e,  input bounds,
+
+with f_0 = Z'(H z_0 + grad), F_e = Z' H Z_e, o_0 = A_I z_0, O_e = A_I Z_e, has a Hessian and a
+constraint matrix that do not depend on the measurement. :meth:`CondensedQP.condense` forms
+them (the preparation phase of ``rti``: no measurement needed) and hands them to DAQP, a
+dual active-set solver whose workspace starts from the last solve's active set;
+:meth:`CondensedQP.solve` then only forms the two vectors that do (``F_e e``, ``O_e e``) and
+solves (the feedback). The states' multipliers come back from L' lam = -(H d + grad + A_I'
+lam_I) on the state columns. The work of condensing grows with the cube of the horizon
+(HPIPM's Riccati recursion with its length), so long horizons stay with HPIPM
+(``qp: auto``, docs/solvers.md).
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+import daqp
+import numpy as np
+from scipy.linalg import solve_triangular
+from threadpoolctl import ThreadpoolController
+
+from coopmpc.ocp import OcpLayout
+
+#: DAQP's exit flags (its documentation), for a QP step's status
+DAQP_STATUS = {
+    1: "optimal",
+    2: "soft optimal",
+    -1: "infeasible",
+    -2: "cycling",
+    -3: "unbounded",
+    -4: "iteration limit",
+    -5: "nonconvex",
+    -6: "initial working set overdetermined",
+}
+
+#: what DAQP takes as an absent bound
+DAQP_INF = 1e30
+
+
+@cache
+def _blas() -> ThreadpoolController:
+    """The process's BLAS libraries (found once): condensing runs them on one thread. Its
+    products are small, and OpenBLAS's threads cost more than they give there: paper-2's
+    condensing took 5-8 ms with two threads on a loaded 2-core machine, 1 ms with one."""
+    return ThreadpoolController()
+
+
+class CondensedQP:
+    """The Gauss-Newton QP condensed onto the inputs, and its DAQP workspace.
+
+    ``layout``: the OCP's stage-wise layout (no slacks); ``equality``: which rows of g are the
+    gaps and the initial-state rows; ``x0_rows``: where the latter sit.
+    """
+
+    def __init__(self, layout: OcpLayout, equality: np.ndarray, x0_rows: slice) -> None:
+        nx, N = layout.nx, layout.N
+        self.x_cols = np.concatenate([np.arange(layout.nw)[layout.x_index(k)] for k in range(N + 1)])
+        self.u_cols = np.concatenate([np.arange(layout.nw)[layout.u_index(k)] for k in range(N)])
+        eq_rows = np.flatnonzero(equality)
+        x0 = np.arange(x0_rows.start, x0_rows.stop)
+        gaps = eq_rows[~np.isin(eq_rows, x0)]
+        if len(gaps) != N * nx or len(x0) != nx:
+            raise ValueError(f"condensing needs {N} gaps and one initial state of {nx} rows each")
+        self.eq_rows = np.concatenate([x0, gaps])  # against x_0, ..., x_N: L lower triangular
+        self.ineq_rows = np.flatnonzero(~np.asarray(equality, bool))
+        self.nx, self.nU = nx, len(self.u_cols)
+        self.model: daqp.Model | None = None
+        self._key: tuple | None = None  # the linearisation the workspace holds (kept alive)
+
+    def condense(
+        self, w: np.ndarray, g: np.ndarray, A: np.ndarray, grad: np.ndarray, H: np.ndarray, reg: float
+    ) -> bool:
+        """Condense the QP linearised at w (g, the dense A, grad; Hessian H + reg I) and load its
+        Hessian and constraint matrix into DAQP; nothing of it depends on the initial state's
+        offset. False (nothing loaded) for a non-finite A. The linearisation is held, so that
+        condensing the same one again is free (the feedback of a prepared sample)."""
+        held = self._key
+        same = held is not None and held[3] == reg
+        if same and all(a is b for a, b in zip(held[:3], (A, grad, H), strict=True)):
+            return True
+        if not np.all(np.isfinite(A)):
+            return False
+        with _blas().limit(limits=1, user_api="blas"):
+            self._condense(w, g, A, grad, H, reg)
+        return True
+
+    def _condense(
+        self, w: np.ndarray, g: np.ndarray, A: np.ndarray, grad: np.ndarray, H: np.ndarray, reg: float
+    ) -> None:
+        held = self._key
+        Hn = H + reg * np.eye(len(w))
+        xc, uc, nx = self.x_cols, self.u_cols, self.nx
+        E = A[self.eq_rows]
+        L = E[:, xc]
+        if held is None and not (np.all(np.diag(L) == 1.0) and not np.any(np.triu(L, 1))):
+            raise ValueError("condensing needs the gaps x_{k+1} - F(x_k, u_k), stage by stage")
+        nX = len(xc)
+        rhs = np.zeros((nX, self.nU + 1 + nX))
+        rhs[:, : self.nU] = -E[:, uc]
+        rhs[nx:, self.nU] = -g[self.eq_rows[nx:]]  # the gaps; the x_0 rows wait for e
+        rhs[:, self.nU + 1 :] = np.eye(nX)  # L^-1 itself: its first nx columns map e, all give lam
+        S = solve_triangular(L, rhs, lower=True, unit_diagonal=True, check_finite=False)
+        self.L_inv_T = S[:, self.nU + 1 :].T.copy()
+        nw = len(w)
+        Z, z0, Ze = np.zeros((nw, self.nU)), np.zeros(nw), np.zeros((nw, nx))
+        Z[xc], z0[xc], Ze[xc] = S[:, : self.nU], S[:, self.nU], S[:, self.nU + 1 : self.nU + 1 + nx]
+        Z[uc, np.arange(self.nU)] = 1.0
+        HZ = Hn @ Z
+        A_I = A[self.ineq_rows]
+        self.grad = grad
+        self.Hd = Z.T @ HZ
+        self.f0 = Z.T @ (Hn @ z0 + self.grad)
+        self.Fe = HZ.T @ Ze
+        self.G = A_I @ Z
+        self.o0 = A_I @ z0 + g[self.ineq_rows]
+        self.Oe = A_I @ Ze
+        self.Z, self.z0, self.Ze, self.Hn, self.A_I = Z, z0, Ze, Hn, A_I
+        if self.model is None:
+            self.model = daqp.Model()
+            m = self.nU + len(self.ineq_rows)
+            flag = self.model.setup(self.Hd, self.f0, self.G, np.full(m, DAQP_INF), np.full(m, -DAQP_INF))[0]
+        else:
+            flag = self.model.update(H=self.Hd, A=self.G)
+        if flag < 0:
+            raise RuntimeError(f"DAQP set-up failed ({flag}): the condensed Hessian is not positive definite")
+        self._key = (A, grad, H, reg)
+
+    def solve(
+        self,
+        w: np.ndarray,
+        e: np.ndarray,
+        lbg: np.ndarray,
+        ubg: np.ndarray,
+        lbw: np.ndarray,
+        ubw: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, str]:
+        """The condensed QP's step for the initial-state offset e = x(t_i) - x_0, within the
+        bounds given now: (d, lam_g, lam_x, DAQP's exit flag, its status), the multipliers in
+        CasADi's signs and in HPIPM's form (the initial state's on x_0's bounds)."""
+        uc, ineq = self.u_cols, self.ineq_rows
+        o = self.o0 + self.Oe @ e
+        upper = np.concatenate([ubw[uc] - w[uc], ubg[ineq] - o])
+        lower = np.concatenate([lbw[uc] - w[uc], lbg[ineq] - o])
+        np.clip(upper, -DAQP_INF, DAQP_INF, out=upper)
+        np.clip(lower, -DAQP_INF, DAQP_INF, out=lower)
+        model = self.model
+        model.update(f=self.f0 + self.Fe @ e, bupper=upper, blower=lower)
+        du, _, flag, info = model.solve()
+        du = np.asarray(du, float)
+        d = self.Z @ du + self.z0 + self.Ze @ e
+        lam = np.asarray(info["lam"], float)
+        lam_I = lam[self.nU :]
+        lam_g = np.zeros(len(lbg))
+        lam_g[ineq] = lam_I
+        lam_x = np.zeros(len(w))
+        lam_x[uc] = lam[: self.nU]
+        # stationarity on the states: L' lam_E = -(H d + grad + A_I' lam_I + lam_x)_x
+        r = self.Hn @ d + self.grad + self.A_I.T @ lam_I
+        lam_E = -self.L_inv_T @ r[self.x_cols]
+        lam_x[self.x_cols[: self.nx]] = lam_E[: self.nx]  # the x_0 rows as x_0's bounds
+        lam_g[self.eq_rows[self.nx :]] = lam_E[self.nx :]
+        return d, lam_g, lam_x, int(flag), DAQP_STATUS.get(int(flag), f"exit flag {flag}")
