@@ -144,3 +144,25 @@ def test_auto_condenses_short_horizons_only():
     ocp = long.ocp()
     assert ocp.N * nu > DENSE_QP_MAX_INPUTS
     assert make_backend("rti", ocp).gn.qp_solver == "hpipm"
+
+
+def test_a_condensed_hessian_daqp_cannot_factorise_fails_the_step_not_the_run(qps, monkeypatch):
+    """On a random paper-2 scene a linearisation near a singularity (Jacobian entries of 1e12)
+    gave a condensed Hessian DAQP's set-up refused (exit flag -1): that step fails with the
+    reason, and the next linearisation gets a fresh workspace."""
+    sc, ocp, dense, _, plan = qps
+    p = ocp.parameters(plan[ocp.layout.x_index(0)])
+    g, A, grad = dense.linearise(plan, p)
+    model = dense.dense.model
+
+    class Refusing:  # DAQP's set-up refusing the condensed Hessian
+        def update(self, **kwargs):
+            return -1
+
+    monkeypatch.setattr(dense.dense, "model", Refusing())
+    step = dense.step(plan, g, A, grad)
+    assert not step.ok and "ill-conditioned" in step.status
+    assert dense.dense.model is None
+    g, A, grad = dense.linearise(plan, p)  # a new linearisation: set up anew
+    step = dense.step(plan, g, A, grad)
+    assert step.ok and dense.dense.model is not model

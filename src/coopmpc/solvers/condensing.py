@@ -83,34 +83,50 @@ class CondensedQP:
         self.nx, self.nU = nx, len(self.u_cols)
         self.model: daqp.Model | None = None
         self._key: tuple | None = None  # the linearisation the workspace holds (kept alive)
+        self._checked = False  # whether the equality rows' structure was checked
+        self.failure = ""  # why the last condense failed
 
     def condense(
         self, w: np.ndarray, g: np.ndarray, A: np.ndarray, grad: np.ndarray, H: np.ndarray, reg: float
     ) -> bool:
         """Condense the QP linearised at w (g, the dense A, grad; Hessian H + reg I) and load its
         Hessian and constraint matrix into DAQP; nothing of it depends on the initial state's
-        offset. False (nothing loaded) for a non-finite A. The linearisation is held, so that
-        condensing the same one again is free (the feedback of a prepared sample)."""
+        offset. False (nothing loaded, :attr:`failure` says why) for a non-finite A or one whose
+        condensed Hessian DAQP cannot factorise. The linearisation is held, so that condensing
+        the same one again is free (the feedback of a prepared sample)."""
         held = self._key
         same = held is not None and held[3] == reg
         if same and all(a is b for a, b in zip(held[:3], (A, grad, H), strict=True)):
             return True
+        self._key = None
         if not np.all(np.isfinite(A)):
+            self.failure = "non-finite linearisation"
             return False
         with _blas().limit(limits=1, user_api="blas"):
-            self._condense(w, g, A, grad, H, reg)
+            flag = self._condense(w, g, A, grad, H, reg)
+        if flag < 0:
+            # a linearisation near a singularity (Jacobian entries of 1e12 on a random paper-2
+            # scene): the condensed Hessian's factorisation fails; a failed step, and a fresh
+            # workspace for the next
+            self.model = None
+            self.failure = f"condensed QP ill-conditioned (DAQP set-up: exit flag {flag})"
+            return False
+        self._key = (A, grad, H, reg)
         return True
 
     def _condense(
         self, w: np.ndarray, g: np.ndarray, A: np.ndarray, grad: np.ndarray, H: np.ndarray, reg: float
-    ) -> None:
-        held = self._key
+    ) -> int:
+        """The condensed QP into DAQP's workspace; DAQP's exit flag of its set-up."""
+        checked = self._checked
         Hn = H + reg * np.eye(len(w))
         xc, uc, nx = self.x_cols, self.u_cols, self.nx
         E = A[self.eq_rows]
         L = E[:, xc]
-        if held is None and not (np.all(np.diag(L) == 1.0) and not np.any(np.triu(L, 1))):
-            raise ValueError("condensing needs the gaps x_{k+1} - F(x_k, u_k), stage by stage")
+        if not checked:
+            if not (np.all(np.diag(L) == 1.0) and not np.any(np.triu(L, 1))):
+                raise ValueError("condensing needs the gaps x_{k+1} - F(x_k, u_k), stage by stage")
+            self._checked = True
         nX = len(xc)
         rhs = np.zeros((nX, self.nU + 1 + nX))
         rhs[:, : self.nU] = -E[:, uc]
@@ -134,13 +150,9 @@ class CondensedQP:
         self.Z, self.z0, self.Ze, self.Hn, self.A_I = Z, z0, Ze, Hn, A_I
         if self.model is None:
             self.model = daqp.Model()
-            m = self.nU + len(self.ineq_rows)
-            flag = self.model.setup(self.Hd, self.f0, self.G, np.full(m, DAQP_INF), np.full(m, -DAQP_INF))[0]
-        else:
-            flag = self.model.update(H=self.Hd, A=self.G)
-        if flag < 0:
-            raise RuntimeError(f"DAQP set-up failed ({flag}): the condensed Hessian is not positive definite")
-        self._key = (A, grad, H, reg)
+            free = np.full(self.nU + len(self.ineq_rows), DAQP_INF)  # bounds come with each solve
+            return int(self.model.setup(self.Hd, self.f0, self.G, free, -free)[0])
+        return int(self.model.update(H=self.Hd, A=self.G))
 
     def solve(
         self,
@@ -161,7 +173,10 @@ class CondensedQP:
         np.clip(upper, -DAQP_INF, DAQP_INF, out=upper)
         np.clip(lower, -DAQP_INF, DAQP_INF, out=lower)
         model = self.model
-        model.update(f=self.f0 + self.Fe @ e, bupper=upper, blower=lower)
+        flag = model.update(f=self.f0 + self.Fe @ e, bupper=upper, blower=lower)
+        if flag < 0:  # bounds that cross (DAQP checks them here)
+            nothing = np.zeros(len(w)), np.zeros(len(lbg)), np.zeros(len(w))
+            return *nothing, int(flag), DAQP_STATUS.get(int(flag), f"exit flag {flag}")
         du, _, flag, info = model.solve()
         du = np.asarray(du, float)
         d = self.Z @ du + self.z0 + self.Ze @ e

@@ -341,7 +341,7 @@ class GaussNewtonQP:
             return QpStep.failed(w, len(g), "non-finite linearisation")
         if self.dense is not None and not soft:
             if not self.dense.condense(w, g, A, grad, self.H_cost_dense, reg):
-                return QpStep.failed(w, len(g), "non-finite linearisation")
+                return QpStep.failed(w, len(g), self.dense.failure)
             e = -g[self.x0_rows]  # the rows x_0 - x(t_i): the measurement's offset
             d, lam_g, lam_x, flag, status = self.dense.solve(w, e, self.lbg, self.ubg, ocp.lbw, ocp.ubw)
             return QpStep(d, lam_g, lam_x, flag > 0 and bool(np.all(np.isfinite(d))), status)
