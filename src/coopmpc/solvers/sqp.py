@@ -1,20 +1,23 @@
-"""Sequential quadratic programming with HPIPM: ``sqp`` (converged) and ``rti`` (real-time iteration).
+"""Sequential quadratic programming: ``sqp`` (converged) and ``rti`` (real-time iteration).
 
 Both linearise the stage-wise NLP of :meth:`OptimalControlProblem.transcribe` (MX:
 the RK4 step and the constraints are function calls, so their derivatives are
 generated once per function, not expanded through the whole horizon), take the
 Gauss-Newton Hessian (the cost is quadratic, so it is the cost's exact Hessian and
 constant; the constraints' curvature is left out, as in acados' default) and solve
-the QP with HPIPM's Riccati-based interior-point method through CasADi's ``conic``.
+the QP condensed onto the inputs with DAQP, hot-started
+(:mod:`coopmpc.solvers.condensing`; short horizons), or stage-wise with HPIPM's
+Riccati-based interior-point method through CasADi's ``conic`` (long horizons and the
+softened QP): the option ``qp``.
 
 - ``sqp`` iterates to a KKT point with a backtracking line search on the
   l1 merit function ``J + mu |violation|_1``, and a Levenberg-Marquardt term on the
   Hessian that grows on each rejected full step and shrinks on each accepted one
   (see :meth:`_SqpBase.converge`).
 - ``rti`` takes one full SQP step per sample from the shifted previous solution,
-  as acados' SQP_RTI: the *preparation* (linearisation at the shifted guess) does
-  not need the new measurement, only the *feedback* (the QP) does; both times are
-  reported. The first call is solved to convergence (an initialisation), and every
+  as acados' SQP_RTI: the *preparation* (linearisation at the shifted guess, and the
+  condensing) does not need the new measurement, only the *feedback* (the QP) does;
+  both times are reported. The first call is solved to convergence (an initialisation), and every
   iterate's constraint violation is checked: above ``violation_tol`` the step is
   reported as failed and the controller falls back.
 
@@ -376,7 +379,7 @@ class GaussNewtonQP:
 
 @dataclass
 class QpStep:
-    """One QP's outcome: the step d, the multipliers, success, HPIPM's status, and for the
+    """One QP's outcome: the step d, the multipliers, success, the QP solver's status, and for the
     softened QP its slacks (None for the hard one)."""
 
     d: np.ndarray
@@ -557,7 +560,7 @@ class _SqpBase:
 
 @register("sqp")
 class SqpBackend(_SqpBase):
-    """Gauss-Newton SQP with HPIPM, iterated to convergence."""
+    """Gauss-Newton SQP, iterated to convergence."""
 
     name = "sqp"
 
@@ -568,7 +571,7 @@ class SqpBackend(_SqpBase):
 
 @register("rti")
 class RtiBackend(_SqpBase):
-    """Real-time iteration: one Gauss-Newton SQP step with HPIPM per sample."""
+    """Real-time iteration: one Gauss-Newton SQP step per sample."""
 
     name = "rti"
 
