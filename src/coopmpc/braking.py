@@ -89,20 +89,25 @@ class Brake:
                 worst, row = float(margins[k]), k
         return x_next.ravel(), worst, row
 
-    def predict(self, x: np.ndarray, rate: float) -> tuple[float, int, float]:
+    def predict(self, x: np.ndarray, rate: float) -> tuple[float, int, float, int]:
         """The smallest relative margin of any state constraint along the braking predicted
-        from x, the row it belongs to (index), and the smallest margin over the first sample."""
+        from x, the row it belongs to (index), the smallest margin over the first sample, and
+        the samples the stop keeps every bound for (all of them if it does)."""
         ocp = self.ocp
         worst, row, first = np.inf, 0, np.nan
-        for step in range(max(1, int(round(self.horizon / ocp.h)))):
+        steps = max(1, int(round(self.horizon / ocp.h)))
+        inside = steps
+        for step in range(steps):
             x, margin, k = self._interval(x, self.law(x, rate), step * ocp.h)
             if step == 0:
                 first = margin
             if not margin >= worst:
                 worst, row = margin, k
+            if not margin >= 0 and inside == steps:
+                inside = step
             if not np.all(np.isfinite(x)) or np.linalg.norm(x[ocp.system.m : 2 * ocp.system.m]) < 1e-4:
                 break
-        return worst, row, first
+        return worst, row, first, inside
 
     def choose(self, x: np.ndarray, plan_input: np.ndarray | None = None) -> Braking:
         """The braking action whose predicted stop keeps the nearest constraint furthest inside.
@@ -118,11 +123,13 @@ class Brake:
         names = ocp.current_state_set.names
         options = []
         for rate in self.rates:
-            margin, row, first = self.predict(x, rate)
-            options.append((margin, first, Braking(self.law(x, rate), rate, names[row], margin)))
+            margin, row, first, inside = self.predict(x, rate)
+            options.append((margin, first, Braking(self.law(x, rate), rate, names[row], margin), inside))
         admissible = [o for o in options if o[1] >= 0]  # whose next sample keeps every bound
         if admissible:
-            return max(admissible, key=lambda o: o[0] if np.isfinite(o[0]) else -np.inf)[2]
+            # the stop that keeps every bound longest (all the way, if any does), then the one
+            # whose nearest constraint stays furthest inside
+            return max(admissible, key=lambda o: (o[3], o[0] if np.isfinite(o[0]) else -np.inf))[2]
         if (
             plan_input is not None
             and np.all(np.isfinite(plan_input))
@@ -130,5 +137,5 @@ class Brake:
             and np.all(plan_input <= ocp.u_upper)
         ):
             _, first, row = self._interval(x, plan_input, 0.0)
-            options.append((first, first, Braking(np.array(plan_input, float), 0.0, names[row], first)))
+            options.append((first, first, Braking(np.array(plan_input, float), 0.0, names[row], first), 0))
         return max(options, key=lambda o: o[1] if np.isfinite(o[1]) else -np.inf)[2]
