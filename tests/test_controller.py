@@ -110,3 +110,19 @@ def test_when_no_stop_keeps_the_bounds_the_best_next_sample_is_applied(ocp):
     assert np.isclose(chosen.margin, max(firsts))
     assert (chosen.rate == 0.0) == (int(np.argmax(firsts)) == len(brake.rates))
     assert brake.choose(X0, u_plan).rate > 0  # at rest a stop keeps every bound: it brakes
+
+
+def test_among_admissible_stops_the_one_keeping_the_bounds_longest_is_chosen(ocp, monkeypatch):
+    """Random paper-2 scenes braked with the stop whose worst margin was least bad, though it
+    crossed a bound sooner than another; an arm then met its joint bound within samples.
+    A stop that keeps every bound all the way wins by its margin; when none does, the one
+    that keeps them longest."""
+    brake = Brake(ocp, rates=(0.5, 1.0, 2.0))
+    # rate: (worst margin, its row, first sample's margin, samples inside every bound)
+    late_but_deep = {0.5: (-0.5, 0, 0.1, 12), 1.0: (-0.05, 1, 0.1, 2), 2.0: (-0.2, 2, -0.1, 20)}
+    monkeypatch.setattr(brake, "predict", lambda x, rate: late_but_deep[rate])
+    assert brake.choose(X0).rate == 0.5  # 2.0 keeps them longer but not its first sample
+    steps = int(round(brake.horizon / ocp.h))
+    all_the_way = {0.5: (0.02, 0, 0.1, steps), 1.0: (0.05, 1, 0.1, steps), 2.0: (-0.01, 2, 0.2, 5)}
+    monkeypatch.setattr(brake, "predict", lambda x, rate: all_the_way[rate])
+    assert brake.choose(X0).rate == 1.0

@@ -11,8 +11,9 @@ object stops within ``|v_O| / k`` of where it is (eq. coupled_dynamics of the pa
 closed-chain terms M~, C~, g~ and the grasp matrix G). Inputs are kept in U (clipped to the
 box, or the braking part scaled down until the torques hold). Which rate: every candidate
 rate is simulated on the model (the OCP's RK4 step, obstacles moving as predicted) until
-the team is at rest or for ``horizon`` seconds, and the one whose nearest state constraint
-(:meth:`~coopmpc.constraints.ConstraintSet.margins`) stays furthest inside its bound is
+the team is at rest or for ``horizon`` seconds, and the one that keeps every bound for the
+most samples (all of them, if any stop does), then whose nearest state constraint
+(:meth:`~coopmpc.constraints.ConstraintSet.margins`) stays furthest inside its bound, is
 applied; it never steers toward the goal.
 """
 
