@@ -24,7 +24,7 @@ planned scenes that reached the goal, and the planning and optimisation times (m
 The scenes are the same with and without the guide (one generator, one seed).
 ``--against ROWS.json [...]`` compares with other studies of the same scenes (rows.json
 files, a later file's row of a scene replacing an earlier's, as re-runs do): only the
-summary, nothing is run (``--against`` alone) or after the run.
+summary; nothing is run when the rows come from ``--rows`` too, otherwise after the run.
 """
 
 from __future__ import annotations
