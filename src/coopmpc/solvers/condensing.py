@@ -50,6 +50,12 @@ DAQP_STATUS = {
     -6: "initial working set overdetermined",
 }
 
+
+def _status(flag: int) -> str:
+    """The meaning of a DAQP exit flag."""
+    return DAQP_STATUS.get(flag, f"exit flag {flag}")
+
+
 #: what DAQP takes as an absent bound
 DAQP_INF = 1e30
 
@@ -118,12 +124,11 @@ class CondensedQP:
         self, w: np.ndarray, g: np.ndarray, A: np.ndarray, grad: np.ndarray, H: np.ndarray, reg: float
     ) -> int:
         """The condensed QP into DAQP's workspace; DAQP's exit flag of its set-up."""
-        checked = self._checked
         Hn = H + reg * np.eye(len(w))
         xc, uc, nx = self.x_cols, self.u_cols, self.nx
         E = A[self.eq_rows]
         L = E[:, xc]
-        if not checked:
+        if not self._checked:
             if not (np.all(np.diag(L) == 1.0) and not np.any(np.triu(L, 1))):
                 raise ValueError("condensing needs the gaps x_{k+1} - F(x_k, u_k), stage by stage")
             self._checked = True
@@ -176,7 +181,7 @@ class CondensedQP:
         flag = model.update(f=self.f0 + self.Fe @ e, bupper=upper, blower=lower)
         if flag < 0:  # bounds that cross (DAQP checks them here)
             nothing = np.zeros(len(w)), np.zeros(len(lbg)), np.zeros(len(w))
-            return *nothing, int(flag), DAQP_STATUS.get(int(flag), f"exit flag {flag}")
+            return *nothing, int(flag), _status(int(flag))
         du, _, flag, info = model.solve()
         du = np.asarray(du, float)
         d = self.Z @ du + self.z0 + self.Ze @ e
@@ -191,4 +196,4 @@ class CondensedQP:
         lam_E = -self.L_inv_T @ r[self.x_cols]
         lam_x[self.x_cols[: self.nx]] = lam_E[: self.nx]  # the x_0 rows as x_0's bounds
         lam_g[self.eq_rows[self.nx :]] = lam_E[self.nx :]
-        return d, lam_g, lam_x, int(flag), DAQP_STATUS.get(int(flag), f"exit flag {flag}")
+        return d, lam_g, lam_x, int(flag), _status(int(flag))

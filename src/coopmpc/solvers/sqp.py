@@ -279,7 +279,7 @@ class GaussNewtonQP:
         self,
         w: np.ndarray,
         g: np.ndarray,
-        A: np.ndarray | ca.DM,
+        A: np.ndarray,
         grad: np.ndarray,
         lam_g: np.ndarray,
         lam_x: np.ndarray,
@@ -290,8 +290,7 @@ class GaussNewtonQP:
         signs: negative multipliers on lower bounds), both over ``max(1, |grad J|)``, with the
         initial-state rows carried by the multipliers of x_0's bounds, as in the QP.
         """
-        At_lam = A.T @ lam_g if isinstance(A, np.ndarray) else np.array(A.T @ ca.DM(lam_g)).ravel()
-        stationarity = grad + At_lam + lam_x
+        stationarity = grad + A.T @ lam_g + lam_x
         free = self.not_x0
         lam = np.concatenate([lam_g, lam_x[free]])
         dist = np.concatenate(
@@ -305,21 +304,18 @@ class GaussNewtonQP:
         scale = max(1.0, float(np.max(np.abs(grad), initial=0.0)))
         return float(max(np.max(np.abs(stationarity), initial=0.0), np.max(comp, initial=0.0))) / scale
 
-    def linearise(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray | ca.DM, np.ndarray]:
-        """(g, A, grad J) at (w, p), g and grad J as arrays; A dense in NumPy for the condensed
-        QP, a DM for HPIPM's."""
-        if self.dense is not None:
-            g, A, grad = self._lin_np(w, p)
-            return g, A, grad
-        g, A, grad = self.lin(w, p)
-        return np.array(g).ravel(), A, np.array(grad).ravel()
+    def linearise(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(g, A, grad J) at (w, p), from the compiled buffers: g and grad J flat, A dense
+        (HPIPM takes it in the Jacobian's sparsity, :meth:`step`)."""
+        g, A, grad = self._lin_np(w, p)
+        return g, A, grad
 
     def residuals(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
         """(g, J, the first interval's path constraints run from x(t_i)) at (w, p)."""
         g, J, first = self._res_np(w, p)
         return g, float(J[0]), first
 
-    def prepare_step(self, w: np.ndarray, g: np.ndarray, A: np.ndarray | ca.DM, grad: np.ndarray) -> None:
+    def prepare_step(self, w: np.ndarray, g: np.ndarray, A: np.ndarray, grad: np.ndarray) -> None:
         """What of a step from this linearisation needs no measurement: for DAQP, condensing
         (:meth:`step` from the same linearisation then only solves); nothing for HPIPM."""
         if self.dense is not None:
@@ -329,7 +325,7 @@ class GaussNewtonQP:
         self,
         w: np.ndarray,
         g: np.ndarray,
-        A: np.ndarray | ca.DM,
+        A: np.ndarray,
         grad: np.ndarray,
         regularization: float | None = None,
         soft: bool = False,
@@ -348,8 +344,7 @@ class GaussNewtonQP:
             e = -g[self.x0_rows]  # the rows x_0 - x(t_i): the measurement's offset
             d, lam_g, lam_x, flag, status = self.dense.solve(w, e, self.lbg, self.ubg, ocp.lbw, ocp.ubw)
             return QpStep(d, lam_g, lam_x, flag > 0 and bool(np.all(np.isfinite(d))), status)
-        if not isinstance(A, ca.DM):  # the condensed QP's linearisation, for the softened QP
-            A = ca.DM(self.A_sparsity, A[self._A_rows, self._A_cols])
+        A = ca.DM(self.A_sparsity, A[self._A_rows, self._A_cols])  # HPIPM's form: the Jacobian's sparsity
         H = self.H if regularization is None else self.hessian(reg)
         lba, uba = self.lbg - g, self.ubg - g
         lbx, ubx = ocp.lbw - w, ocp.ubw - w
