@@ -32,6 +32,33 @@ def assert_spd(A: np.ndarray, what: str) -> None:
     assert lo > 0, f"{what} is not positive definite (smallest eigenvalue {lo:.3g})"
 
 
+def assert_f_jacobian_matches_finite_differences(
+    system, x: np.ndarray, u: np.ndarray, theta: np.ndarray
+) -> None:
+    """The Jacobian that CasADi's derivatives of a call to f go through (``f_param.jacobian()``,
+    the implicit-function form of :func:`coopmpc.system.dynamics_jacobian`), and
+    ``System.jacobians``, against central differences of f in x, u and theta."""
+    xdot = np.array(system.f_param(x, u, theta)).ravel()
+    blocks = [np.array(b) for b in system.f_param.jacobian()(x, u, theta, xdot)]
+    A, B = (np.array(v) for v in system.jacobians(x, u, theta))
+    np.testing.assert_allclose(A, blocks[0], rtol=1e-12, atol=1e-12 * np.abs(A).max())
+    np.testing.assert_allclose(B, blocks[1], rtol=1e-12, atol=1e-12 * np.abs(B).max())
+    h = 1e-6
+    points = [x, u, theta]
+    for which, jac in enumerate(blocks):
+        columns = []
+        for k in range(len(points[which])):
+            step = np.zeros(len(points[which]))
+            step[k] = h * max(1.0, abs(points[which][k]))
+            plus, minus = list(points), list(points)
+            plus[which], minus[which] = points[which] + step, points[which] - step
+            diff = np.array(system.f_param(*plus)).ravel() - np.array(system.f_param(*minus)).ravel()
+            columns.append(diff / (2 * step[k]))
+        fd = np.column_stack(columns)
+        scale = max(1.0, np.abs(fd).max())
+        np.testing.assert_allclose(jac, fd, atol=1e-6 * scale, err_msg=f"df/d{('x', 'u', 'theta')[which]}")
+
+
 def consistent_state(scenario, rng: np.random.Generator, pose_step: float = 0.1, speed: float = 0.3):
     """A state satisfying the grasps: the paper's start pose perturbed, q by inverse kinematics.
 

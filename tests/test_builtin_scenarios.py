@@ -17,6 +17,7 @@ import pytest
 from helpers import (
     Case,
     assert_drawn_and_reported,
+    assert_f_jacobian_matches_finite_differences,
     assert_skew,
     assert_spd,
     consistent_state,
@@ -80,6 +81,17 @@ def test_coupled_model_physics(scenario, rng):
         assert_skew(K, 1e-8 * max(1.0, np.abs(K).max()), "M~_dot - 2 C~")
         assert dE.item() == pytest.approx(power.item(), rel=1e-8, abs=1e-8)
         np.testing.assert_allclose(dr.ravel(), 0, atol=1e-9)
+
+
+def test_f_jacobian_of_the_implicit_form_against_finite_differences(scenario, rng):
+    """Redundant agents (weighted resolution) and 6-DOF objects: the Jacobian the OCP's derivatives
+    use, against central differences of f."""
+    sy = scenario.system
+    u_max = scenario.problem.situation.limits.u_max
+    xs, residual = consistent_state(scenario, rng, pose_step=0.05)
+    assert residual < 1e-10
+    theta = np.array(sy.theta_nominal) * rng.uniform(0.7, 1.3, len(sy.theta_nominal))
+    assert_f_jacobian_matches_finite_differences(sy, xs, rng.uniform(-u_max, u_max), theta)
 
 
 def test_short_closed_loop_keeps_every_constraint(scenario, tmp_path):

@@ -16,7 +16,18 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
-from helpers import L1, L2, PI, SHOULDER, assert_skew, assert_spd, case, consistent_state, time_derivative
+from helpers import (
+    L1,
+    L2,
+    PI,
+    SHOULDER,
+    assert_f_jacobian_matches_finite_differences,
+    assert_skew,
+    assert_spd,
+    case,
+    consistent_state,
+    time_derivative,
+)
 from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation
 
@@ -309,6 +320,13 @@ def test_f_jacobians_against_finite_differences(scenario, derived, rng):
         Ju_fd = np.column_stack([(f(x, u + h * e) - f(x, u - h * e)) / (2 * h) for e in np.eye(sy.nu)])
         np.testing.assert_allclose(Jx, Jx_fd, atol=1e-6 * max(1.0, np.abs(Jx).max()))
         np.testing.assert_allclose(Ju, Ju_fd, atol=1e-8 * max(1.0, np.abs(Ju).max()))
+
+
+def test_f_jacobian_of_the_implicit_form_against_finite_differences(scenario, rng):
+    sy = scenario.system
+    for x in states(scenario, rng, 3):
+        theta = np.array(sy.theta_nominal) * rng.uniform(0.7, 1.3, len(sy.theta_nominal))
+        assert_f_jacobian_matches_finite_differences(sy, x, rng.uniform(-10, 10, sy.nu), theta)
 
 
 def test_f_agrees_with_joint_space_agents_and_newton_euler_object(scenario, rng):

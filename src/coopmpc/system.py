@@ -12,7 +12,6 @@ translations with no, one, or all three rotations.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -119,6 +118,19 @@ def grasp_error(p_E: ca.SX, R_E: ca.SX, p_O: ca.SX, R_O: ca.SX, grasp: Grasp) ->
         rotation_error(R_E, R_target),
         0.5 * (3 - ca.trace(R_E @ R_target.T)),
     )
+
+
+def dynamics_jacobian(f1: ca.SX, f3: ca.SX, M: ca.SX, residual: ca.SX, z: ca.SX) -> ca.SX:
+    """d[f1; f2; f3]/dz of eq. (main_system), with f2 the object acceleration ``a`` that solves
+    the closed chain's equations of motion ``residual(z, a) = M a + b(z) = 0``.
+
+    By the implicit function theorem ``df2/dz = -M^-1 d residual/dz`` at ``a = f2``, where
+    ``residual`` is the Newton-Euler inverse dynamics of the chain: no derivative of M, of its
+    inverse or of the Christoffel terms is formed (about 1.3-1.7x fewer operations than
+    differentiating f2 = M^-1 (..) itself, on the built-in teams). ``residual`` holds the
+    symbol ``a``, to be replaced by the nominal f2 (the derivative's caller has it).
+    """
+    return ca.vertcat(ca.jacobian(f1, z), -ca.solve(M, ca.jacobian(residual, z)), ca.jacobian(f3, z))
 
 
 def grasp_matrix(object_jacobians: list[ca.SX]) -> ca.SX:
@@ -262,6 +274,11 @@ class System:
         Gs, G_dots, Ms, Cs, gs, qdots, p_Es, R_Es = [], [], [], [], [], [], [], []
         energy = 0
         M_eff, bias, Gt_u = 0, 0, 0
+        # the object's acceleration as a free symbol: the residual of the closed chain's equations
+        # of motion at it gives f's Jacobian without differentiating through the mass matrix
+        # (see dynamics_jacobian)
+        a = ca.SX.sym("a", m)
+        residual = 0
         residuals, bodies_c, bodies_P, bodies_Q, manip, links = [], [], [], [], [], []
         for i, agent in enumerate(self.agents):
             qi = q[self.q_slices[i]]
@@ -274,8 +291,13 @@ class System:
             # f_2 needs no task-space inverses.
             M_eff += H.T @ B @ H
             # H^T (B H_dot v_O + N qdot + g_q) by Newton-Euler, with qddot = H_dot v_O
-            bias += H.T @ inverse_dynamics(agent.chain, qi, dqi, ca.jtimes(H @ v_O, qi, dqi))
+            H_dot_v = ca.jtimes(H @ v_O, qi, dqi)
+            bias += H.T @ inverse_dynamics(agent.chain, qi, dqi, H_dot_v)
             Gt_u += J_O.T @ u[i * m : (i + 1) * m]
+            # the same with the object accelerating at a: qddot = H a + H_dot v_O
+            residual += (
+                H.T @ inverse_dynamics(agent.chain, qi, dqi, H @ a + H_dot_v) - J_O.T @ u[i * m : (i + 1) * m]
+            )
             Gs.append(J_O)
             G_dots.append(J_O_dot)
             Ms.append(M)
@@ -316,20 +338,46 @@ class System:
         self.x_sym, self.u_sym, self.theta_sym = x, u, theta
         self.theta_nominal = self.object.parameters()
         f_expr = ca.vertcat(f1, f2, f3)
+        # f's Jacobian, given f's value (CasADi passes a Jacobian the nominal outputs)
+        xdot = ca.SX.sym("out_xdot", self.nx)
+        z = ca.vertcat(x, u, theta)
+        jac = dynamics_jacobian(f1, f3, M_O + M_eff, M_O @ a + C_O @ v_O + g_O + residual, z)
+        jac = ca.substitute(jac, a, xdot[m : 2 * m])
+        jac_blocks = ca.horzsplit(jac, [0, self.nx, self.nx + self.nu, z.shape[0]])
+        names_in, names_jac = ["x", "u", "theta", "out_xdot"], ["jac_xdot_x", "jac_xdot_u", "jac_xdot_theta"]
         # jac_penalty 0: derivatives of calls to f (in the MX transcription) go through its one
         # Jacobian, not through forward/reverse functions for each number of directions: 13x
         # less generated code for two 11-joint agents (229 -> 17 MB for IPOPT's jac_g)
         self.f_param = ca.Function(
-            "f", [x, u, theta], [f_expr], ["x", "u", "theta"], ["xdot"], CALL_DERIVATIVES
+            "f",
+            [x, u, theta],
+            [f_expr],
+            ["x", "u", "theta"],
+            ["xdot"],
+            {
+                **CALL_DERIVATIVES,
+                "custom_jacobian": ca.Function("jac_f", [x, u, theta, xdot], jac_blocks, names_in, names_jac),
+            },
         )
         self.coupled_param = ca.Function(
             "coupled", [x, theta], [M_t, C_t, g_t, G, G_dot], ["x", "theta"], ["M", "C", "g", "G", "G_dot"]
         )
         self.energy_param = ca.Function("energy", [x, theta], [energy], ["x", "theta"], ["E"])
         nominal = ca.DM(self.theta_nominal)
-        f_nom, M_n, C_n, g_n, E_n = ca.substitute([f_expr, M_t, C_t, g_t, energy], [theta], [nominal])
-        self._f_param_expr = f_expr
-        self.f = ca.Function("f", [x, u], [f_nom], ["x", "u"], ["xdot"], CALL_DERIVATIVES)
+        f_nom, M_n, C_n, g_n, E_n, *jac_nom = ca.substitute(
+            [f_expr, M_t, C_t, g_t, energy, *jac_blocks[:2]], [theta], [nominal]
+        )
+        self._f_jacobian = ca.Function(
+            "AB",
+            [x, u, theta],
+            ca.substitute(jac_blocks[:2], [xdot], [f_expr]),
+            ["x", "u", "theta"],
+            ["A", "B"],
+        )
+        jac_nom_fn = ca.Function("jac_f", [x, u, xdot], jac_nom, ["x", "u", "out_xdot"], names_jac[:2])
+        self.f = ca.Function(
+            "f", [x, u], [f_nom], ["x", "u"], ["xdot"], {**CALL_DERIVATIVES, "custom_jacobian": jac_nom_fn}
+        )
         self.coupled = ca.Function(
             "coupled", [x], [M_n, C_n, g_n, G, G_dot], ["x"], ["M", "C", "g", "G", "G_dot"]
         )
@@ -364,11 +412,10 @@ class System:
             self._ik.append(ca.Function(f"ik_{i}", [xo, qi], [r, ca.jacobian(r, qi)]))
 
     # ------------------------------------------------------------------ numeric helpers
-    @cached_property
+    @property
     def jacobians(self) -> ca.Function:
-        """(x, u, theta) -> (df/dx, df/du), built on first use."""
-        x, u, theta, f = self.x_sym, self.u_sym, self.theta_sym, self._f_param_expr
-        return ca.Function("AB", [x, u, theta], [ca.jacobian(f, x), ca.jacobian(f, u)])
+        """(x, u, theta) -> (df/dx, df/du) (:func:`dynamics_jacobian`)."""
+        return self._f_jacobian
 
     @property
     def n_bodies(self) -> int:
