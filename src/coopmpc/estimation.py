@@ -50,7 +50,7 @@ import numpy as np
 
 from coopmpc.codegen import NumpyCall, compile_function, compile_function_later
 from coopmpc.object import OBJECT_PARAMETERS
-from coopmpc.ocp import OptimalControlProblem
+from coopmpc.ocp import OptimalControlProblem, rk4_step
 from coopmpc.system import POSE_COORDS
 
 #: The parameter groups a filter can estimate, by their entries of theta.
@@ -130,8 +130,10 @@ class LoadEstimator:
         self.Q = settings.model_noise**2 * np.eye(nx)
         self.P0 = np.diag(np.square(std))  # the parameters' prior
         self.P: np.ndarray | None = None  # of [x; pi], from the first measurement on
-        x, u, th = ca.SX.sym("x", nx), ca.SX.sym("u", system.nu), ca.SX.sym("theta", len(theta0))
-        x_next = ocp.F(x, u, th)[0]
+        # f called (MX): the derivatives go through f's own Jacobian (system.dynamics_jacobian)
+        F = rk4_step(system.f_param, ocp.h, ocp.config.rk_substeps, ca.MX)
+        x, u, th = ca.MX.sym("x", nx), ca.MX.sym("u", system.nu), ca.MX.sym("theta", len(theta0))
+        x_next = F(x, u, th)[0]
         jac_theta = ca.jacobian(x_next, th)[:, self.index.tolist()]
         predict = ca.Function(
             "load_estimator_prediction", [x, u, th], [x_next, ca.horzcat(ca.jacobian(x_next, x), jac_theta)]
