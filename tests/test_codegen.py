@@ -309,6 +309,27 @@ def test_a_function_compiled_later_runs_in_the_vm_until_its_library_is_ready(tmp
     assert not isinstance(again, BackgroundCompile) and again.class_name() == "External"
 
 
+def test_functions_compiled_together_are_waited_for_or_run_in_the_vm(tmp_path: Path) -> None:
+    """compile_functions: with wait, every function compiled (a compiler each, at once) with the
+    same numbers; without, each a background compile, or the cached library."""
+    from coopmpc.codegen import BackgroundCompile, compile_functions
+
+    x = ca.SX.sym("x", 2)
+    functions = [make_function(), ca.Function("other", [x], [ca.cos(x) * x[1]])]
+    compiled = compile_functions(functions, wait=True, cache_dir=tmp_path / "a")
+    for fn, got in zip(functions, compiled, strict=True):
+        assert got.class_name() == "External" and got.name() == fn.name()
+        assert_same(got, fn, *([X0, P0] if fn.n_in() == 2 else [X0[:2]]))
+    later = compile_functions(functions, wait=False, cache_dir=tmp_path / "b")
+    assert all(isinstance(f, BackgroundCompile) for f in later)
+    for f in later:
+        f.wait()
+    assert [f.class_name() for f in compile_functions(functions, wait=False, cache_dir=tmp_path / "b")] == [
+        "External",
+        "External",
+    ]
+
+
 def test_numpy_call_gives_the_functions_outputs(tmp_path: Path) -> None:
     """Through the buffers: vectors flat, matrices dense (structural zeros as zeros), new arrays
     at every call, in the VM and compiled alike."""

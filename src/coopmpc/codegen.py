@@ -104,6 +104,7 @@ __all__ = [
     "compile_function",
     "compile_function_info",
     "compile_function_later",
+    "compile_functions",
     "default_cache_dir",
     "find_compiler",
 ]
@@ -514,6 +515,18 @@ def compile_function_later(
     if isinstance(job, CompileResult):
         return job.function
     return BackgroundCompile(job)
+
+
+def compile_functions(
+    functions: Sequence[ca.Function], wait: bool, cache_dir: Path | str | None = None
+) -> list[ca.Function | BackgroundCompile]:
+    """Several functions compiled at once, a compiler of its own for each one missing from the
+    cache (in threads): with ``wait`` the compiled functions once every compiler finished,
+    otherwise what :func:`compile_function_later` gives for each."""
+    later = [compile_function_later(fn, cache_dir) for fn in functions]
+    if not wait:
+        return later
+    return [fn.wait().function if isinstance(fn, BackgroundCompile) else fn for fn in later]
 
 
 def compile_function_info(

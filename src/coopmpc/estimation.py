@@ -48,7 +48,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from coopmpc.codegen import NumpyCall, compile_function, compile_function_later
+from coopmpc.codegen import NumpyCall, compile_functions
 from coopmpc.object import OBJECT_PARAMETERS
 from coopmpc.ocp import OptimalControlProblem, rk4_step
 from coopmpc.system import POSE_COORDS
@@ -139,7 +139,7 @@ class LoadEstimator:
             "load_estimator_prediction", [x, u, th], [x_next, ca.horzcat(ca.jacobian(x_next, x), jac_theta)]
         )
         if compile:  # the filter in CasADi's virtual machine until it is built, unless waited for
-            predict = (compile_function if wait_for_compiler else compile_function_later)(predict)
+            predict = compile_functions([predict], wait_for_compiler)[0]
         self._predict = NumpyCall(predict)
         self.x: np.ndarray | None = None  # the filtered state
         self.min_mass = 1e-3 * float(system.theta_nominal[0])  # the estimate never goes below

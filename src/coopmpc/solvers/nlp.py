@@ -19,8 +19,7 @@ import numpy as np
 from pydantic import ConfigDict, model_validator
 
 from coopmpc.codegen import (
-    compile_function,
-    compile_function_later,
+    compile_functions,
     resolved,
     still_compiling,
     wait_for_compiler,
@@ -128,8 +127,9 @@ class NlpsolBackend:
         self._oracles: dict[str, Any] = {}
         self._on_vm = False
         if compile_code:  # nlpsol's function cache, prepopulated with the compiled oracles
-            build = compile_function if checked.wait_for_compiler else compile_function_later
-            self._oracles = {name: build(solver.get_function(name)) for name in self.oracles}
+            oracles = [solver.get_function(name) for name in self.oracles]
+            compiled = compile_functions(oracles, checked.wait_for_compiler)
+            self._oracles = dict(zip(self.oracles, compiled, strict=True))
             self._on_vm = still_compiling(self._oracles.values())
             if not self._on_vm:
                 solver = self._with_cache()

@@ -56,8 +56,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from coopmpc.codegen import (
     NumpyCall,
-    compile_function,
-    compile_function_later,
+    compile_functions,
     still_compiling,
     wait_for_compiler,
 )
@@ -174,8 +173,7 @@ class GaussNewtonQP:
             "coopmpc_res", [w, p], [nlp["g"], nlp["f"], first(p[:nx], w[ocp.layout.u_index(0)], p)]
         )
         if options["compile"]:
-            build = compile_function if options["wait_for_compiler"] else compile_function_later
-            lin, res = build(lin), build(res)  # two compilers at once when both are missing
+            lin, res = compile_functions([lin, res], options["wait_for_compiler"])
         self.lin, self.res = lin, res
         self._lin_np, self._res_np = NumpyCall(lin), NumpyCall(res)
         N, nx, nu = ocp.N, ocp.system.nx, ocp.system.nu
