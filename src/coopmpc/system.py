@@ -126,7 +126,7 @@ def dynamics_jacobian(f1: ca.SX, f3: ca.SX, M: ca.SX, residual: ca.SX, z: ca.SX)
 
     By the implicit function theorem ``df2/dz = -M^-1 d residual/dz`` at ``a = f2``, where
     ``residual`` is the Newton-Euler inverse dynamics of the chain: no derivative of M, of its
-    inverse or of the Christoffel terms is formed (about 1.3-1.7x fewer operations than
+    inverse or of the Christoffel terms is formed (1.2-1.7x fewer operations than
     differentiating f2 = M^-1 (..) itself, on the built-in teams). ``residual`` holds the
     symbol ``a``, to be replaced by the nominal f2 (the derivative's caller has it).
     """
