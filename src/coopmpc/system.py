@@ -367,7 +367,8 @@ class System:
         f_nom, M_n, C_n, g_n, E_n, *jac_nom = ca.substitute(
             [f_expr, M_t, C_t, g_t, energy, *jac_blocks[:2]], [theta], [nominal]
         )
-        self._f_jacobian = ca.Function(
+        #: (x, u, theta) -> (df/dx, df/du) (:func:`dynamics_jacobian`)
+        self.jacobians = ca.Function(
             "AB",
             [x, u, theta],
             ca.substitute(jac_blocks[:2], [xdot], [f_expr]),
@@ -412,11 +413,6 @@ class System:
             self._ik.append(ca.Function(f"ik_{i}", [xo, qi], [r, ca.jacobian(r, qi)]))
 
     # ------------------------------------------------------------------ numeric helpers
-    @property
-    def jacobians(self) -> ca.Function:
-        """(x, u, theta) -> (df/dx, df/du) (:func:`dynamics_jacobian`)."""
-        return self._f_jacobian
-
     @property
     def n_bodies(self) -> int:
         """Collision bodies: one per agent, then the object."""
