@@ -194,3 +194,29 @@ def test_sqp_converges_where_the_gauss_newton_steps_alone_stall():
     assert abs(sol.objective - reference.objective) <= 1e-6 * abs(reference.objective)
     g, A, grad = sqp.gn.linearise(sol.w, ocp.parameters(x1))
     assert sqp.gn.violation(g) < sqp.options["tol_violation"]
+
+
+def test_ipopt_retries_on_the_exact_hessian_where_l_bfgs_ends_without_a_solution():
+    """paper-2's cold start: L-BFGS needs more than 5 iterations, Newton's steps on the exact
+    Hessian fewer. With ``ipopt.max_iter`` 5 the first solve ends at its limit and the retry
+    from the same guess reaches the solution of an unlimited solve; without the retry the
+    failure is returned; a solve out of its wall time is not retried (no time is left)."""
+    sc = case("paper-2")
+    ocp = sc.ocp()
+    x0, guess = sc.x0, ocp.initial_guess(sc.x0)
+    reference = make_backend("ipopt", ocp).solve(x0, guess, None)
+    assert reference.success and reference.iterations > 5
+    limited = make_backend("ipopt", ocp, {"ipopt.max_iter": 5})
+    sol = limited.solve(x0, guess, None)
+    assert sol.success, sol.status
+    assert sol.status.startswith("Maximum_Iterations_Exceeded on L-BFGS, then on the exact Hessian")
+    assert limited.exact_hessian().options["ipopt.hessian_approximation"] == "exact"
+    assert sol.iterations > 5
+    assert abs(sol.objective - reference.objective) <= 1e-6 * abs(reference.objective)
+    np.testing.assert_allclose(sol.w, reference.w, atol=1e-4)
+    alone = make_backend("ipopt", ocp, {"ipopt.max_iter": 5, "exact_hessian_retry": False})
+    failed = alone.solve(x0, guess, None)
+    assert not failed.success and failed.status == "Maximum_Iterations_Exceeded"
+    out_of_time = make_backend("ipopt", ocp, {}, time_limit=1e-6)
+    late = out_of_time.solve(x0, guess, None)
+    assert late.status == "Maximum_WallTime_Exceeded" and out_of_time._exact is None

@@ -16,7 +16,7 @@ from typing import Any, ClassVar
 
 import casadi as ca
 import numpy as np
-from pydantic import ConfigDict, model_validator
+from pydantic import ConfigDict, Field, model_validator
 
 from coopmpc.codegen import (
     compile_functions,
@@ -89,10 +89,17 @@ class NlpsolOptions(BackendOptions):
 
 
 class IpoptOptions(NlpsolOptions):
-    """ipopt: ``compile`` and any IPOPT option as ``ipopt.<name>`` (or a CasADi nlpsol option)."""
+    """ipopt: ``compile``, ``exact_hessian_retry`` and any IPOPT option as ``ipopt.<name>`` (or a
+    CasADi nlpsol option)."""
 
     plugin: ClassVar[str] = "ipopt"
     defaults: ClassVar[dict[str, Any]] = IPOPT_DEFAULTS
+
+    exact_hessian_retry: bool = Field(
+        True,
+        description="a solve that ends without a solution on the L-BFGS Hessian is solved once more from "
+        "the same warm start on the exact Hessian (built at the first such solve)",
+    )
 
 
 class FatropOptions(NlpsolOptions):
@@ -113,7 +120,8 @@ class NlpsolBackend:
 
     def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
         self.ocp = ocp
-        checked = self.Options.model_validate(options)
+        options_given = dict(options)
+        self.checked = checked = self.Options.model_validate(options)
         compile_code, self.slack_tol = checked.compile, checked.slack_tol
         options = dict(checked.model_extra or {})
         self.options = {**self.defaults, **self.plugin_options(ocp), **options}
@@ -126,6 +134,8 @@ class NlpsolBackend:
         #: in CasADi's virtual machine until they are ready
         self._oracles: dict[str, Any] = {}
         self._on_vm = False
+        if self.options.get("ipopt.hessian_approximation") == "exact" and "nlp_hess_l" not in self.oracles:
+            self.oracles = (*self.oracles, "nlp_hess_l")
         if compile_code:  # nlpsol's function cache, prepopulated with the compiled oracles
             oracles = [solver.get_function(name) for name in self.oracles]
             compiled = compile_functions(oracles, checked.wait_for_compiler)
@@ -135,6 +145,7 @@ class NlpsolBackend:
                 solver = self._with_cache()
         self.solver = solver
         self.options["compile"] = compile_code
+        self.given, self.time_limit = options_given, time_limit
 
     def _with_cache(self) -> ca.Function:
         """The nlpsol with its function cache prepopulated with the compiled oracles."""
@@ -220,9 +231,47 @@ class IpoptBackend(NlpsolBackend):
     defaults = IPOPT_DEFAULTS
     Options = IpoptOptions
 
+    def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
+        super().__init__(ocp, options, time_limit)
+        self.retry = self.checked.exact_hessian_retry and (
+            self.options["ipopt.hessian_approximation"] != "exact"
+        )
+        self._exact: IpoptBackend | None = None  # the retry's back-end, once a solve needed it
+
     def time_limit_option(self, seconds: float) -> dict[str, Any]:
         """IPOPT's wall-time limit."""
         return {"ipopt.max_wall_time": float(seconds)}
+
+    def exact_hessian(self) -> IpoptBackend:
+        """This back-end on the exact Hessian of the Lagrangian, in CasADi's virtual machine:
+        the Hessian's C source is large (43 MB for paper-2, beyond what is compiled), and
+        generating it alone would keep a larger team's first retry waiting for minutes."""
+        if self._exact is None:
+            options = {
+                **self.given,
+                "compile": False,
+                "ipopt.hessian_approximation": "exact",
+                "exact_hessian_retry": False,
+            }
+            self._exact = IpoptBackend(self.ocp, options, self.time_limit)
+        return self._exact
+
+    def solve(self, x0: np.ndarray, w_guess: np.ndarray, lam_guess: np.ndarray | None) -> Solution:
+        """One solve to convergence on the L-BFGS Hessian; one that ends without a solution
+        (neither a success nor softened: the iteration limit, a restoration failure, an
+        evaluation error) is solved again from the same warm start on the exact Hessian, unless
+        it ran out of its wall time. The quasi-Newton steps can stall where the constraints'
+        curvature decides, near a singularity or a bound the plan meets at a corner: on random
+        paper-2 scenes the IPOPT rescue of ``rti`` ended at its iteration limit in states where
+        the exact Hessian solved the softened OCP with zero slack in 24-36 iterations (docs/safety.md)."""
+        sol = super().solve(x0, w_guess, lam_guess)
+        if sol.success or sol.softened or not self.retry or sol.status == "Maximum_WallTime_Exceeded":
+            return sol
+        retry = self.exact_hessian().solve(x0, w_guess, lam_guess)
+        retry.status = f"{sol.status} on L-BFGS, then on the exact Hessian: {retry.status}"
+        retry.iterations += sol.iterations
+        retry.solve_time += sol.solve_time
+        return retry
 
 
 @register("fatrop")
