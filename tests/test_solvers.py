@@ -200,7 +200,8 @@ def test_ipopt_retries_on_the_exact_hessian_where_l_bfgs_ends_without_a_solution
     """paper-2's cold start: L-BFGS needs more than 5 iterations, Newton's steps on the exact
     Hessian fewer. With ``ipopt.max_iter`` 5 the first solve ends at its limit and the retry
     from the same guess reaches the solution of an unlimited solve; without the retry the
-    failure is returned; a solve out of its wall time is not retried (no time is left)."""
+    failure is returned; a solve out of its wall time is not retried (no time is left), and
+    under a time limit the retry is off unless asked for, then built with the back-end."""
     sc = case("paper-2")
     ocp = sc.ocp()
     x0, guess = sc.x0, ocp.initial_guess(sc.x0)
@@ -217,6 +218,8 @@ def test_ipopt_retries_on_the_exact_hessian_where_l_bfgs_ends_without_a_solution
     alone = make_backend("ipopt", ocp, {"ipopt.max_iter": 5, "exact_hessian_retry": False})
     failed = alone.solve(x0, guess, None)
     assert not failed.success and failed.status == "Maximum_Iterations_Exceeded"
-    out_of_time = make_backend("ipopt", ocp, {}, time_limit=1e-6)
+    out_of_time = make_backend("ipopt", ocp, {"exact_hessian_retry": True}, time_limit=1e-6)
+    assert out_of_time._exact is not None  # built with the back-end: no sample waits for it
     late = out_of_time.solve(x0, guess, None)
-    assert late.status == "Maximum_WallTime_Exceeded" and out_of_time._exact is None
+    assert late.status == "Maximum_WallTime_Exceeded"  # not retried
+    assert not make_backend("ipopt", ocp, {}, time_limit=1.0).retry  # default: off under a time limit

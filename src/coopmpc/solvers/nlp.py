@@ -95,10 +95,11 @@ class IpoptOptions(NlpsolOptions):
     plugin: ClassVar[str] = "ipopt"
     defaults: ClassVar[dict[str, Any]] = IPOPT_DEFAULTS
 
-    exact_hessian_retry: bool = Field(
-        True,
+    exact_hessian_retry: bool | None = Field(
+        None,
         description="a solve that ends without a solution on the L-BFGS Hessian is solved once more from "
-        "the same warm start on the exact Hessian (built at the first such solve)",
+        "the same warm start on the exact Hessian; default: without a time limit (built at the first such "
+        "solve), not with one (true then builds it with the back-end)",
     )
 
 
@@ -233,10 +234,13 @@ class IpoptBackend(NlpsolBackend):
 
     def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
         super().__init__(ocp, options, time_limit)
-        self.retry = self.checked.exact_hessian_retry and (
+        retry = self.checked.exact_hessian_retry
+        self.retry = (time_limit is None if retry is None else retry) and (
             self.options["ipopt.hessian_approximation"] != "exact"
         )
         self._exact: IpoptBackend | None = None  # the retry's back-end, once a solve needed it
+        if self.retry and time_limit is not None:  # no sample under a time limit waits for its build
+            self.exact_hessian()
 
     def time_limit_option(self, seconds: float) -> dict[str, Any]:
         """IPOPT's wall-time limit."""
@@ -245,7 +249,9 @@ class IpoptBackend(NlpsolBackend):
     def exact_hessian(self) -> IpoptBackend:
         """This back-end on the exact Hessian of the Lagrangian, in CasADi's virtual machine:
         the Hessian's C source is large (43 MB for paper-2, beyond what is compiled), and
-        generating it alone would keep a larger team's first retry waiting for minutes."""
+        generating it alone would keep a larger team's first retry waiting for minutes. Its
+        build is not cheap either: 85 s and 6.5 GB of memory for tiago-3-table's OCP, then
+        about 10 s per iteration (docs/solvers.md)."""
         if self._exact is None:
             options = {
                 **self.given,
