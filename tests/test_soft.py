@@ -122,14 +122,20 @@ class FailingBackend:
         return self.inner.solve(x0, w_guess, lam_guess)
 
 
-def test_failed_solves_near_the_sphere_brake_without_collision(paper1):
+@pytest.mark.parametrize("rates, by", [(None, {"law"}), ((0.02,), {"ocp"})])
+def test_failed_solves_near_the_sphere_brake_without_collision(paper1, rates, by):
     """paper-1's team heads for the gap beside the sphere; from t = 3 s on every solve fails. The
     controller brakes: the team comes to rest holding the object, inputs in U, and no body ever
-    touches the sphere or another (audited at 10 points per sample on the plant)."""
+    touches the sphere or another (audited at 10 points per sample on the plant). With the
+    braking rates the law stops inside every bound; with only a rate far too slow to stop
+    before the sphere (0.02/s: no rate's stop keeps the bounds), the braking OCP does."""
     from coopmpc.simulation import Plant
 
     ocp = paper1.ocp()
     ctrl = Controller(ocp, FailingBackend(make_backend("rti", ocp, {"compile": False}), first=31))
+    if rates is not None:
+        ctrl.brake = Brake(ocp, rates=rates)
+    chosen = set()
     plant = Plant(paper1.system)
     cs, env = ocp.current_state_set, ocp.current_state_set.env0
     x = paper1.x0.copy()
@@ -141,6 +147,7 @@ def test_failed_solves_near_the_sphere_brake_without_collision(paper1):
         assert info.fallback == (k >= 30)
         if info.fallback:
             assert info.diagnosis["status"] == "forced failure" and "brake" in info.diagnosis
+            chosen.add(info.diagnosis["brake"]["by"])
         _, xs = plant.step(x, info.u, 0.1 * k, 0.1)
         g = np.array([cs(xi, env) for xi in xs])
         clearance = g[
@@ -150,6 +157,7 @@ def test_failed_solves_near_the_sphere_brake_without_collision(paper1):
         x = xs[-1]
     assert worst > 0
     assert np.linalg.norm(x[m : 2 * m]) < 0.05  # at rest after 4 s of braking
+    assert by <= chosen
 
 
 def test_a_fallback_is_diagnosed_in_the_result(paper1):

@@ -15,40 +15,93 @@ the team is at rest or for ``horizon`` seconds, and the one that keeps every bou
 most samples (all of them, if any stop does), then whose nearest state constraint
 (:meth:`~coopmpc.constraints.ConstraintSet.margins`) stays furthest inside its bound, is
 applied; it never steers toward the goal.
+
+When no rate's stop keeps every bound all the way (an arm nearing a singularity as the object
+slows, where joint speeds grow), a short braking OCP (:class:`BrakingOcp`) is solved: the
+controller's OCP, same horizon, constraints, bounds and margins, with the cost of a stop where
+the team is (:func:`braking_situation`). Its first input is applied if it keeps every bound
+with zero slack over its horizon and on the model's next sample; otherwise the rates decide
+as above.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from coopmpc.constraints import obstacle_env
-from coopmpc.ocp import OptimalControlProblem
+from coopmpc.ocp import OptimalControlProblem, Situation
+from coopmpc.solvers import Solution, make_backend
+from coopmpc.system import System
 
 RATES = (0.5, 1.0, 2.0, 4.0)  # 1/s
+#: the braking OCP's weight on the object's velocity (stage and terminal, per (m/s)^2 and
+#: (rad/s)^2), and the share of the controller's input weights it keeps
+STOP_WEIGHT, STOP_INPUT_SHARE = 100.0, 1e-3
+
+
+def braking_situation(situation: Situation, system: System, x: np.ndarray) -> Situation:
+    """The situation of a stop where the team is, at state x: the goal is x at rest (the
+    object's pose and the joints as they are, their holding wrench the input reference), the
+    cost weighs the object's velocity only (``STOP_WEIGHT``, also as the terminal weight) and
+    the inputs' offset from holding lightly (``STOP_INPUT_SHARE`` of the controller's R);
+    obstacles, bounds, margins and the load are the controller's."""
+    m = system.m
+    x_rest = np.array(x, float)
+    x_rest[m : 2 * m] = 0.0
+    Q = np.zeros(system.nx)
+    Q[m : 2 * m] = STOP_WEIGHT
+    R = STOP_INPUT_SHARE * np.asarray(situation.R_diag, float)
+    return replace(situation, x_des=x_rest, Q_diag=Q, R_diag=R, P_diag=Q.copy())
+
+
+class BrakingOcp:
+    """The controller's OCP with the cost of a stop (:func:`braking_situation`), solved by
+    IPOPT on the softened problem: same horizon, sampling, constraints and bounds (its
+    generated code is the controller's OCP's, so a compiled IPOPT rescue's cache serves it),
+    no terminal set, the terminal weight given. Built at the first sample that needs it."""
+
+    def __init__(self, ocp: OptimalControlProblem, time_limit: float | None = None) -> None:
+        config = replace(ocp.config, terminal_weight="given", terminal_alpha=None, parametric=True, soft=True)
+        situation = braking_situation(ocp.situation, ocp.system, ocp.x_des)
+        self.ocp = OptimalControlProblem(ocp.system, config, situation, ocp.obstacle_names, ocp.state_set)
+        self.backend = make_backend("ipopt", self.ocp, {}, time_limit)
+
+    def solve(self, situation: Situation, x: np.ndarray, guess: np.ndarray) -> Solution:
+        """The stop from state x in the controller's situation now, from the guess ``guess``."""
+        self.ocp.set_situation(braking_situation(situation, self.ocp.system, x))
+        return self.backend.solve(x, guess, None)
 
 
 @dataclass(frozen=True)
 class Braking:
-    """The braking action chosen at one sample: the input, the rate k, and the nearest
-    constraint along its predicted stop (name, relative margin; negative: violated). Rate 0:
-    no stop stayed inside the bounds, and the failed plan's first input, whose next sample
-    did best, is applied (:meth:`Brake.choose`)."""
+    """The braking action chosen at one sample: the input, the rate k, the nearest constraint
+    along its predicted stop (name, relative margin; negative: violated), and what chose it
+    (``by``): ``law`` (the rate's braking law), ``ocp`` (the braking OCP's first input; rate 0,
+    the margin the nearest along its plan) or ``plan`` (rate 0: no stop stayed inside the
+    bounds, and the failed plan's first input, whose next sample did best, is applied;
+    :meth:`Brake.choose`)."""
 
     u: np.ndarray
     rate: float
     nearest: str
     margin: float
+    by: str = "law"
 
 
 class Brake:
     """Brings the team to rest holding the object (see the module docstring)."""
 
     def __init__(
-        self, ocp: OptimalControlProblem, rates: tuple[float, ...] = RATES, horizon: float = 2.0
+        self,
+        ocp: OptimalControlProblem,
+        rates: tuple[float, ...] = RATES,
+        horizon: float = 2.0,
+        time_limit: float | None = None,
     ) -> None:
-        self.ocp, self.rates, self.horizon = ocp, rates, horizon
+        self.ocp, self.rates, self.horizon, self.time_limit = ocp, rates, horizon, time_limit
+        self._stop_ocp: BrakingOcp | None = None  # built at the first sample that needs it
 
     def law(self, x: np.ndarray, rate: float) -> np.ndarray:
         """The braking input at state x for decay rate ``rate``, in U."""
@@ -90,14 +143,45 @@ class Brake:
                 worst, row = float(margins[k]), k
         return x_next.ravel(), worst, row
 
+    def _steps(self) -> int:
+        """The samples a predicted stop is followed for."""
+        return max(1, int(round(self.horizon / self.ocp.h)))
+
+    def planned_stop(self, x: np.ndarray, rate: float) -> Braking | None:
+        """The braking OCP's first input from state x (its guess the braking law at ``rate``
+        over the horizon), if its plan keeps every bound with zero slack and every state
+        constraint holds on the model along it (the substeps included); else None."""
+        ocp = self.ocp
+        if self._stop_ocp is None:
+            self._stop_ocp = BrakingOcp(ocp, self.time_limit)
+        X, U, xk = [x], [], x
+        for _ in range(ocp.N):
+            U.append(self.law(xk, rate))
+            xk = np.array(ocp.F(xk, U[-1], ocp.situation.theta)[0]).ravel()
+            X.append(xk)
+        guess = ocp.layout.pack(np.array(X), np.array(U))
+        if not np.all(np.isfinite(guess)):  # the law overflowed on the way (near a singularity)
+            guess = ocp.initial_guess(x)
+        sol = self._stop_ocp.solve(ocp.situation, x, guess)
+        if not sol.success:
+            return None
+        worst, row, xk = np.inf, 0, x
+        for k, u in enumerate(ocp.layout.unpack(sol.w)[1]):
+            xk, margin, r = self._interval(xk, u, k * ocp.h)
+            if not margin >= worst:
+                worst, row = margin, r
+        if not worst >= 0:
+            return None
+        u0 = sol.w[ocp.layout.u_index(0)]
+        return Braking(np.array(u0, float), 0.0, ocp.current_state_set.names[row], worst, by="ocp")
+
     def predict(self, x: np.ndarray, rate: float) -> tuple[float, int, float, int]:
         """The smallest relative margin of any state constraint along the braking predicted
         from x, the row it belongs to (index), the smallest margin over the first sample, and
         the samples the stop keeps every bound for (all of them if it does)."""
         ocp = self.ocp
         worst, row, first = np.inf, 0, np.nan
-        steps = max(1, int(round(self.horizon / ocp.h)))
-        inside = steps
+        steps = inside = self._steps()
         for step in range(steps):
             x, margin, k = self._interval(x, self.law(x, rate), step * ocp.h)
             if step == 0:
@@ -113,13 +197,15 @@ class Brake:
     def choose(self, x: np.ndarray, plan_input: np.ndarray | None = None) -> Braking:
         """The braking action whose predicted stop keeps the nearest constraint furthest inside.
 
-        Only stops whose first sample (the one applied now) keeps every bound are chosen
-        from. When no stop's first sample does (a state the law cannot slow inside the
-        bounds, for instance an arm whose joint speeds grow as the object slows), the next
-        sample matters most: the candidate whose first sample keeps its nearest constraint
-        furthest inside is applied, among the braking rates and ``plan_input`` (the first
-        input of the plan the failed solve left, if given, finite and in U; ``rate`` 0 in the
-        result)."""
+        A rate whose stop keeps every bound all the way is applied. When none does, the
+        braking OCP's first input is, if its plan keeps every bound (:meth:`planned_stop`).
+        Otherwise only stops whose first sample (the one applied now) keeps every bound are
+        chosen from, the one that keeps them longest. When no stop's first sample does (a
+        state the law cannot slow inside the bounds, for instance an arm whose joint speeds
+        grow as the object slows), the next sample matters most: the candidate whose first
+        sample keeps its nearest constraint furthest inside is applied, among the braking
+        rates and ``plan_input`` (the first input of the plan the failed solve left, if
+        given, finite and in U; ``rate`` 0 in the result)."""
         ocp = self.ocp
         names = ocp.current_state_set.names
         options = []
@@ -127,10 +213,16 @@ class Brake:
             margin, row, first, inside = self.predict(x, rate)
             options.append((margin, first, Braking(self.law(x, rate), rate, names[row], margin), inside))
         admissible = [o for o in options if o[1] >= 0]  # whose next sample keeps every bound
+        # the stop that keeps every bound longest (all the way, if any does), then the one
+        # whose nearest constraint stays furthest inside
+        best = max(options, key=lambda o: (o[1] >= 0, o[3], o[0] if np.isfinite(o[0]) else -np.inf))
+        if best[1] >= 0 and best[3] == self._steps():
+            return best[2]
+        planned = self.planned_stop(x, best[2].rate)
+        if planned is not None:
+            return planned
         if admissible:
-            # the stop that keeps every bound longest (all the way, if any does), then the one
-            # whose nearest constraint stays furthest inside
-            return max(admissible, key=lambda o: (o[3], o[0] if np.isfinite(o[0]) else -np.inf))[2]
+            return best[2]
         if (
             plan_input is not None
             and np.all(np.isfinite(plan_input))
@@ -138,5 +230,7 @@ class Brake:
             and np.all(plan_input <= ocp.u_upper)
         ):
             _, first, row = self._interval(x, plan_input, 0.0)
-            options.append((first, first, Braking(np.array(plan_input, float), 0.0, names[row], first), 0))
+            options.append(
+                (first, first, Braking(np.array(plan_input, float), 0.0, names[row], first, by="plan"), 0)
+            )
         return max(options, key=lambda o: o[1] if np.isfinite(o[1]) else -np.inf)[2]

@@ -157,7 +157,7 @@ class Controller:
     ) -> None:
         self.ocp = ocp
         self.backend = backend
-        self.brake = Brake(ocp)
+        self.brake = Brake(ocp, time_limit=getattr(backend, "time_limit", None))
         self.margin = PredictionErrorMargin(ocp, *error_margin)
         self.estimator = estimator
         self.guide = guide
@@ -285,6 +285,7 @@ class Controller:
                 braking = self.brake.choose(x, u)
                 info.u = braking.u
                 info.diagnosis["brake"] = {
+                    "by": braking.by,
                     "rate": braking.rate,
                     "nearest": braking.nearest,
                     "margin": braking.margin,

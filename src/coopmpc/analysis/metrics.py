@@ -136,12 +136,12 @@ def first_failure(result: Result) -> str | None:
     if d.get("nearest"):
         line += "; nearest: " + ", ".join(f"{n} ({100 * v:.2g} %)" for n, v in d["nearest"][:2])
     if d.get("brake"):
-        rate = d["brake"]["rate"]
-        line += (
-            f"; braked at {rate:g}/s"
-            if rate
-            else "; no stop stayed inside the bounds: applied the failed plan's first input"
-        )
+        rate, by = d["brake"]["rate"], d["brake"].get("by", "law" if d["brake"]["rate"] else "plan")
+        line += {
+            "law": f"; braked at {rate:g}/s",
+            "ocp": "; braked by the braking OCP (no braking rate's stop kept every bound)",
+            "plan": "; no stop stayed inside the bounds: applied the failed plan's first input",
+        }[by]
     return line
 
 
