@@ -122,7 +122,7 @@ class FailingBackend:
         return self.inner.solve(x0, w_guess, lam_guess)
 
 
-@pytest.mark.parametrize("rates, by", [(None, {"law"}), ((0.02,), {"ocp"})])
+@pytest.mark.parametrize("rates, by", [(None, {"law"}), ((0.02,), {"ocp"})], ids=["law", "braking-ocp"])
 def test_failed_solves_near_the_sphere_brake_without_collision(paper1, rates, by):
     """paper-1's team heads for the gap beside the sphere; from t = 3 s on every solve fails. The
     controller brakes: the team comes to rest holding the object, inputs in U, and no body ever
