@@ -120,8 +120,8 @@ class NlpsolBackend:
     oracles: tuple[str, ...] = ("nlp_jac_g", "nlp_grad_f")
 
     def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
-        self.ocp = ocp
-        options_given = dict(options)
+        self.ocp, self.time_limit = ocp, time_limit
+        self.given = dict(options)  # as given: a variant of this back-end starts from them
         self.checked = checked = self.Options.model_validate(options)
         compile_code, self.slack_tol = checked.compile, checked.slack_tol
         options = dict(checked.model_extra or {})
@@ -146,7 +146,6 @@ class NlpsolBackend:
                 solver = self._with_cache()
         self.solver = solver
         self.options["compile"] = compile_code
-        self.given, self.time_limit = options_given, time_limit
 
     def _with_cache(self) -> ca.Function:
         """The nlpsol with its function cache prepopulated with the compiled oracles."""
