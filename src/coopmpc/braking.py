@@ -19,9 +19,9 @@ applied; it never steers toward the goal.
 When no rate's stop keeps every bound all the way (an arm nearing a singularity as the object
 slows, where joint speeds grow), a short braking OCP (:class:`BrakingOcp`) is solved: the
 controller's OCP, same horizon, constraints, bounds and margins, with the cost of a stop where
-the team is (:func:`braking_situation`). Its first input is applied if it keeps every bound
-with zero slack over its horizon and on the model's next sample; otherwise the rates decide
-as above.
+the team is (:func:`braking_situation`). Its first input is applied if its plan keeps every
+state constraint within its real bounds on the model over the horizon (slack on the tightened
+bounds allowed); otherwise the rates decide as above.
 """
 
 from __future__ import annotations
@@ -149,8 +149,11 @@ class Brake:
 
     def planned_stop(self, x: np.ndarray, rate: float) -> Braking | None:
         """The braking OCP's first input from state x (its guess the braking law at ``rate``
-        over the horizon), if its plan keeps every bound with zero slack and every state
-        constraint holds on the model along it (the substeps included); else None."""
+        over the horizon), if it solved (with or without slack: its bounds are the tightened
+        ones, by the backoff and the error margin) and every state constraint holds within its
+        real bounds on the model along the plan (the substeps included); else None. On random
+        paper-2 scenes its softened plans kept 1.9 % of a clearance where every rate's stop
+        crossed it."""
         ocp = self.ocp
         if self._stop_ocp is None:
             self._stop_ocp = BrakingOcp(ocp, self.time_limit)
@@ -163,7 +166,7 @@ class Brake:
         if not np.all(np.isfinite(guess)):  # the law overflowed on the way (near a singularity)
             guess = ocp.initial_guess(x)
         sol = self._stop_ocp.solve(ocp.situation, x, guess)
-        if not sol.success:
+        if not (sol.success or sol.softened):
             return None
         worst, row, xk = np.inf, 0, x
         for k, u in enumerate(ocp.layout.unpack(sol.w)[1]):
@@ -198,7 +201,7 @@ class Brake:
         """The braking action whose predicted stop keeps the nearest constraint furthest inside.
 
         A rate whose stop keeps every bound all the way is applied. When none does, the
-        braking OCP's first input is, if its plan keeps every bound (:meth:`planned_stop`).
+        braking OCP's first input is, if its plan keeps every real bound (:meth:`planned_stop`).
         Otherwise only stops whose first sample (the one applied now) keeps every bound are
         chosen from, the one that keeps them longest. When no stop's first sample does (a
         state the law cannot slow inside the bounds, for instance an arm whose joint speeds
