@@ -115,9 +115,10 @@ def test_when_no_stop_keeps_the_bounds_the_best_next_sample_is_applied(ocp):
 def test_among_admissible_stops_the_one_keeping_the_bounds_longest_is_chosen(ocp, monkeypatch):
     """Random paper-2 scenes braked with the stop whose worst margin was least bad, though it
     crossed a bound sooner than another; an arm then met its joint bound within samples.
-    A stop that keeps every bound all the way wins by its margin; when none does, the one
-    that keeps them longest."""
+    A stop that keeps every bound all the way wins by its margin; when none does (and the
+    braking OCP finds no stop either), the one that keeps them longest."""
     brake = Brake(ocp, rates=(0.5, 1.0, 2.0))
+    monkeypatch.setattr(brake, "planned_stop", lambda x, rate: None)
     # rate: (worst margin, its row, first sample's margin, samples inside every bound)
     late_but_deep = {0.5: (-0.5, 0, 0.1, 12), 1.0: (-0.05, 1, 0.1, 2), 2.0: (-0.2, 2, -0.1, 20)}
     monkeypatch.setattr(brake, "predict", lambda x, rate: late_but_deep[rate])
