@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from helpers import case
 
-from coopmpc.braking import Brake
+from coopmpc.braking import Brake, Followed
 from coopmpc.controller import Controller
 from coopmpc.solvers import Solution, make_backend
 
@@ -118,12 +118,16 @@ def test_among_admissible_stops_the_one_keeping_the_bounds_longest_is_chosen(ocp
     A stop that keeps every bound all the way wins by its margin; when none does (and the
     braking OCP finds no stop either), the one that keeps them longest."""
     brake = Brake(ocp, rates=(0.5, 1.0, 2.0))
-    monkeypatch.setattr(brake, "planned_stop", lambda x, rate: None)
-    # rate: (worst margin, its row, first sample's margin, samples inside every bound)
+    monkeypatch.setattr(brake, "planned_stop", lambda x, stop, rate: None)
+
+    def predicted(stops):  # rate: (worst margin, its row, first sample's margin, samples inside)
+        held = np.clip(ocp.u_hold, ocp.u_lower, ocp.u_upper)[None]
+        return lambda x, rate: Followed(X0[None], held, *stops[rate])
+
     late_but_deep = {0.5: (-0.5, 0, 0.1, 12), 1.0: (-0.05, 1, 0.1, 2), 2.0: (-0.2, 2, -0.1, 20)}
-    monkeypatch.setattr(brake, "predict", lambda x, rate: late_but_deep[rate])
+    monkeypatch.setattr(brake, "predict", predicted(late_but_deep))
     assert brake.choose(X0).rate == 0.5  # 2.0 keeps them longer but not its first sample
     steps = int(round(brake.horizon / ocp.h))
     all_the_way = {0.5: (0.02, 0, 0.1, steps), 1.0: (0.05, 1, 0.1, steps), 2.0: (-0.01, 2, 0.2, 5)}
-    monkeypatch.setattr(brake, "predict", lambda x, rate: all_the_way[rate])
+    monkeypatch.setattr(brake, "predict", predicted(all_the_way))
     assert brake.choose(X0).rate == 1.0

@@ -26,6 +26,7 @@ bounds allowed); otherwise the rates decide as above.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -90,6 +91,21 @@ class Braking:
     by: str = "law"
 
 
+@dataclass(frozen=True)
+class Followed:
+    """Where a sequence of inputs led from a state on the model (:meth:`Brake.follow`): the
+    states and the inputs applied, the smallest relative margin of any state constraint along
+    the way (substeps included; negative: violated) and its row, the smallest over the first
+    sample, and the samples that kept every bound (all of them, if every one did)."""
+
+    states: np.ndarray
+    inputs: np.ndarray
+    worst: float
+    row: int
+    first: float
+    inside: int
+
+
 class Brake:
     """Brings the team to rest holding the object (see the module docstring)."""
 
@@ -147,55 +163,66 @@ class Brake:
         """The samples a predicted stop is followed for."""
         return max(1, int(round(self.horizon / self.ocp.h)))
 
-    def planned_stop(self, x: np.ndarray, rate: float) -> Braking | None:
-        """The braking OCP's first input from state x (its guess the braking law at ``rate``
-        over the horizon), if it solved (with or without slack: its bounds are the tightened
-        ones, by the backoff and the error margin) and every state constraint holds within its
-        real bounds on the model along the plan (the substeps included); else None. On random
-        paper-2 scenes its softened plans kept 1.9 % of a clearance where every rate's stop
-        crossed it."""
+    def follow(
+        self,
+        x: np.ndarray,
+        inputs: Callable[[np.ndarray], np.ndarray] | np.ndarray,
+        steps: int,
+        until_rest: bool = False,
+    ) -> Followed:
+        """Where ``inputs`` lead from state x on the model over ``steps`` samples (the OCP's
+        RK4 step, obstacles moving as predicted): a feedback law (state -> input) or a
+        sequence of inputs, with ``until_rest`` stopping early once the team is at rest or
+        the state is no longer finite."""
+        ocp = self.ocp
+        m = ocp.system.m
+        worst, row, first, inside = np.inf, 0, np.nan, steps
+        states, applied = [np.asarray(x, float)], []
+        for step in range(steps):
+            u = inputs(x) if callable(inputs) else np.asarray(inputs[step], float)
+            x, margin, k = self._interval(x, u, step * ocp.h)
+            states.append(x)
+            applied.append(u)
+            if step == 0:
+                first = margin
+            if not margin >= worst:  # also catches NaN
+                worst, row = margin, k
+            if not margin >= 0 and inside == steps:
+                inside = step
+            if until_rest and (not np.all(np.isfinite(x)) or np.linalg.norm(x[m : 2 * m]) < 1e-4):
+                break
+        return Followed(np.array(states), np.array(applied), worst, row, first, inside)
+
+    def planned_stop(self, x: np.ndarray, stop: Followed, rate: float) -> Braking | None:
+        """The braking OCP's first input from state x, its guess ``stop`` (the braking law's
+        predicted stop at ``rate``, followed on to the horizon if it ended sooner), if it
+        solved (with or without slack: its bounds are the tightened ones, by the backoff and
+        the error margin) and every state constraint holds within its real bounds on the
+        model along the plan (the substeps included); else None. On random paper-2 scenes its
+        softened plans kept 1.9 % of a clearance where every rate's stop crossed it."""
         ocp = self.ocp
         if self._stop_ocp is None:
             self._stop_ocp = BrakingOcp(ocp, self.time_limit)
-        X, U, xk = [x], [], x
-        for _ in range(ocp.N):
-            U.append(self.law(xk, rate))
-            xk = np.array(ocp.F(xk, U[-1], ocp.situation.theta)[0]).ravel()
-            X.append(xk)
-        guess = ocp.layout.pack(np.array(X), np.array(U))
+        states, inputs = stop.states[: ocp.N + 1], stop.inputs[: ocp.N]
+        if len(inputs) < ocp.N:
+            rest = self.follow(states[-1], lambda xk: self.law(xk, rate), ocp.N - len(inputs))
+            states, inputs = np.vstack([states, rest.states[1:]]), np.vstack([inputs, rest.inputs])
+        guess = ocp.layout.pack(states, inputs)
         if not np.all(np.isfinite(guess)):  # the law overflowed on the way (near a singularity)
             guess = ocp.initial_guess(x)
         sol = self._stop_ocp.solve(ocp.situation, x, guess)
         if not (sol.success or sol.softened):
             return None
-        worst, row, xk = np.inf, 0, x
-        for k, u in enumerate(ocp.layout.unpack(sol.w)[1]):
-            xk, margin, r = self._interval(xk, u, k * ocp.h)
-            if not margin >= worst:
-                worst, row = margin, r
-        if not worst >= 0:
+        plan = self.follow(x, ocp.layout.unpack(sol.w)[1], ocp.N)
+        if not plan.worst >= 0:
             return None
         u0 = sol.w[ocp.layout.u_index(0)]
-        return Braking(np.array(u0, float), 0.0, ocp.current_state_set.names[row], worst, by="ocp")
+        return Braking(np.array(u0, float), 0.0, ocp.current_state_set.names[plan.row], plan.worst, by="ocp")
 
-    def predict(self, x: np.ndarray, rate: float) -> tuple[float, int, float, int]:
-        """The smallest relative margin of any state constraint along the braking predicted
-        from x, the row it belongs to (index), the smallest margin over the first sample, and
-        the samples the stop keeps every bound for (all of them if it does)."""
-        ocp = self.ocp
-        worst, row, first = np.inf, 0, np.nan
-        steps = inside = self._steps()
-        for step in range(steps):
-            x, margin, k = self._interval(x, self.law(x, rate), step * ocp.h)
-            if step == 0:
-                first = margin
-            if not margin >= worst:
-                worst, row = margin, k
-            if not margin >= 0 and inside == steps:
-                inside = step
-            if not np.all(np.isfinite(x)) or np.linalg.norm(x[ocp.system.m : 2 * ocp.system.m]) < 1e-4:
-                break
-        return worst, row, first, inside
+    def predict(self, x: np.ndarray, rate: float) -> Followed:
+        """The stop the braking law at ``rate`` predicts from x, followed until the team is
+        at rest or for ``horizon`` seconds."""
+        return self.follow(x, lambda xk: self.law(xk, rate), self._steps(), until_rest=True)
 
     def choose(self, x: np.ndarray, plan_input: np.ndarray | None = None) -> Braking:
         """The braking action whose predicted stop keeps the nearest constraint furthest inside.
@@ -211,17 +238,18 @@ class Brake:
         given, finite and in U; ``rate`` 0 in the result)."""
         ocp = self.ocp
         names = ocp.current_state_set.names
-        options = []
+        options, stops = [], {}
         for rate in self.rates:
-            margin, row, first, inside = self.predict(x, rate)
-            options.append((margin, first, Braking(self.law(x, rate), rate, names[row], margin), inside))
+            stops[rate] = stop = self.predict(x, rate)
+            braking = Braking(stop.inputs[0], rate, names[stop.row], stop.worst)
+            options.append((stop.worst, stop.first, braking, stop.inside))
         admissible = [o for o in options if o[1] >= 0]  # whose next sample keeps every bound
         # the stop that keeps every bound longest (all the way, if any does), then the one
         # whose nearest constraint stays furthest inside
         best = max(options, key=lambda o: (o[1] >= 0, o[3], o[0] if np.isfinite(o[0]) else -np.inf))
         if best[1] >= 0 and best[3] == self._steps():
             return best[2]
-        planned = self.planned_stop(x, best[2].rate)
+        planned = self.planned_stop(x, stops[best[2].rate], best[2].rate)
         if planned is not None:
             return planned
         if admissible:
