@@ -47,3 +47,17 @@ def test_qp_variants_give_a_row_per_qp_solver_of_sqp_and_rti_only():
     assert [(r["solver"], r["qp"]) for r in rows] == [("ipopt", "-"), ("rti", "daqp"), ("rti", "hpipm")]
     assert all(r["fallbacks"] == 0 and r["violations"] == 0 for r in rows)
     assert all(r["speed-up"].endswith("x") for r in rows)  # each against the one ipopt row
+
+
+def test_midpoint_variants_give_a_row_each_compared_with_their_own_ipopt():
+    from coopmpc.bench import run_benchmark
+
+    rows = run_benchmark(["paper-1"], ["ipopt", "rti"], duration=0.3, midpoints=[False, True])
+    assert [(r["midpoints"], r["solver"]) for r in rows] == [
+        ("off", "ipopt"),
+        ("off", "rti"),
+        ("on", "ipopt"),
+        ("on", "rti"),
+    ]
+    assert all(r["fallbacks"] == 0 and r["violations"] == 0 for r in rows)
+    assert rows[2]["speed-up"] == "1.0x" and rows[0]["speed-up"] == "1.0x"

@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 import scipy.linalg
-from helpers import case
+from helpers import Case, case
 
 from coopmpc.constraints import COLLISION_KINDS
 from coopmpc.ocp import linearisation, minimal_coordinates, rk4_step
@@ -54,6 +54,81 @@ def test_interior_substep_states_lie_on_the_trajectory(scenario):
     first = np.array(rk4_step(system.f, 0.025, 1)(x, u)[0]).ravel()
     assert x_sub.shape == (system.nx, 3)
     np.testing.assert_allclose(x_sub[:, 0], first, atol=1e-12)
+
+
+def test_substep_midpoints_lie_on_the_trajectory(scenario):
+    """With midpoints the check points are, in time order, every substep's middle (its cubic
+    Hermite interpolant) and the interior ends; the ends and the next state are unchanged, and
+    the middles are fourth-order accurate: halving the substep divides their largest error
+    against the plant by about 2^4."""
+    system = scenario.system
+    x = moving_state(scenario)
+    u = system.holding_wrench(x) + np.array([3, 2, 1, 0.3, 3, 2, -1, 0.2])
+    x_next, x_sub = (np.array(v) for v in rk4_step(system.f, 0.1, 2, midpoints=True)(x, u))
+    plain_next, plain_sub = (np.array(v) for v in rk4_step(system.f, 0.1, 2)(x, u))
+    assert x_sub.shape == (system.nx, 3)
+    np.testing.assert_array_equal(x_next, plain_next)
+    np.testing.assert_array_equal(x_sub[:, 1], plain_sub[:, 0])
+    errors = []
+    for n in (2, 4, 8):
+        x_sub = np.array(rk4_step(system.f, 0.1, n, midpoints=True)(x, u)[1])
+        _, xs = Plant(system, rtol=1e-13, atol=1e-13, record=2 * n).step(x, u, 0.0, 0.1)
+        errors.append(max(np.abs(x_sub[:, j] - xs[j]).max() for j in range(0, 2 * n - 1, 2)))
+    assert errors[0] / errors[1] > 10 and errors[1] / errors[2] > 10, errors
+
+
+def test_midpoints_check_the_speed_bounds_in_the_middle_of_every_substep(scenario):
+    """``controller.check_midpoints``: the speed rows at every substep's middle join the rows of
+    every stage (with their bounds and slacks) and rti's first-interval check; the other rows
+    stay at the substep ends."""
+    plain = scenario.ocp()
+    ocp = Case(scenario.scenario.with_changes({"controller.check_midpoints": True})).ocp()
+    speed = [i for i, kind in enumerate(ocp.state_set.kinds) if kind == "velocity"]
+    substeps = scenario.controller.rk_substeps
+    _, lbg, ubg, _, ng_stage = ocp.transcribe()
+    _, plain_lbg, _, _, plain_ng = plain.transcribe()
+    assert len(speed) > 0 and ng_stage[0] - plain_ng[0] == substeps * len(speed)
+    assert len(lbg) - len(plain_lbg) == ocp.N * substeps * len(speed)
+    assert ocp.soft.n - plain.soft.n == 2 * ocp.N * substeps * len(speed)  # two-sided rows
+    middle = [b for b in ocp._stage_blocks(1) if b.tag == "midpoint"]
+    assert [b.j for b in middle] == list(range(1, 2 * substeps, 2))
+    assert all(list(b.state_rows) == speed for b in middle)
+    assert middle[0].names[0].endswith(f"at t+{1.25 * ocp.h:.3g} s")
+    x = moving_state(scenario)
+    u = scenario.system.holding_wrench(x) + np.array([3, 2, 1, 0.3, 3, 2, -1, 0.2])
+    values = np.array(ocp.interval_constraints()(x, u, ocp.parameters(x))).ravel()
+    lower, upper = ocp.interval_bounds(0.01)
+    n = len(ocp.state_set.names)
+    assert len(values) == len(lower) == substeps * (n + len(speed))
+    _, x_sub = (np.array(v) for v in ocp.F(x, u, ocp.situation.theta))
+    np.testing.assert_allclose(values[: len(speed)], ocp.state_set(x_sub[:, 0])[speed], rtol=1e-12)
+    lo, hi = ocp.state_set.tightened(0.01)
+    np.testing.assert_array_equal(lower[: len(speed)], lo[speed])
+    np.testing.assert_array_equal(upper[len(speed) : len(speed) + n], hi)
+
+
+def test_midpoints_keep_a_speed_that_peaks_between_substep_ends_inside_its_bound():
+    """A random paper-2 scene (no obstacle, the goal 10.5 m away): at t = 0.5 s an arm's joint
+    speed, sped up to 0.988 of its bound, turns 20 ms after the new input, between two substep
+    ends, and its peak crosses the bound by 0.045 % (audited at 10 points per sample). Checked
+    in the substeps' middles as well, it stays inside."""
+    import coopmpc
+    from coopmpc.analysis import compute_metrics
+
+    base = coopmpc.load_scenario("paper-2")
+    scene = base.with_changes(
+        {
+            "object_pose_des": [-4.744424014458673, -11.56850887075582, 0.907106781187, 1.570796326795],
+            **{f"agents.{i}.q_des": "auto" for i in range(len(base.agents))},
+        }
+    )
+    speeds = {}
+    for midpoints in (False, True):
+        problem = coopmpc.build(scene.with_changes({"controller.check_midpoints": midpoints}))
+        metrics = compute_metrics(coopmpc.simulate(problem, solver="rti", duration=0.8))
+        speeds[midpoints] = max(metrics.max_abs_qdot.values())
+        assert bool(metrics.violations) == (not midpoints), metrics.violations
+    assert speeds[False] > 1.0 > speeds[True]
 
 
 def test_interval_constraints_are_the_path_constraints_where_the_plant_goes(scenario, ocp):

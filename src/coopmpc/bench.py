@@ -29,6 +29,7 @@ COLUMNS = (
     ("constraints", "{}"),
     ("plant", "{}"),
     ("estimator", "{}"),
+    ("midpoints", "{}"),
     ("solver", "{}"),
     ("qp", "{}"),
     ("median ms", "{:.1f}"),
@@ -107,6 +108,7 @@ def run_benchmark(
     softness: list[bool] | None = None,
     estimators: list[bool] | None = None,
     qps: list[str] | None = None,
+    midpoints: list[bool] | None = None,
 ) -> list[dict]:
     """Run every (scenario, collision formulation, situation, plant, solver); one row each.
 
@@ -118,22 +120,26 @@ def run_benchmark(
     keeps them hard; None keeps the scenario's. ``estimators``: True runs the load estimator
     (``controller.estimator`` with its defaults unless the scenario sets one), False none.
     ``qps``: the QP solvers of ``sqp`` and ``rti`` (their option ``qp``: ``daqp``, ``hpipm``,
-    ``auto``), one row each; None keeps ``auto``.
+    ``auto``), one row each; None keeps ``auto``. ``midpoints``: True checks the speed bounds
+    in the middle of every RK4 substep as well (``controller.check_midpoints``), False not;
+    None keeps the scenario's.
     """
     rows = []
     for name in scenarios:
         loaded = load_scenario(name)
-        for collision, param, soft, plant, estimate in itertools.product(
+        for collision, param, soft, plant, estimate, mid in itertools.product(
             collisions or [None],
             parametric or [None],
             softness or [None],
             plants or ["nominal"],
             estimators or [None],
+            midpoints or [None],
         ):
             changes: dict[str, object] = {
                 "controller.collision": collision,
                 "controller.parametric": param,
                 "controller.soft_constraints": soft,
+                "controller.check_midpoints": mid,
             }
             changes.update(perturbation(plant, loaded))
             sc = loaded.with_changes({k: v for k, v in changes.items() if v is not None})
@@ -143,6 +149,7 @@ def run_benchmark(
             situation = "parameters" if sc.controller.parametric else "constants"
             constraints = "soft" if sc.controller.soft_constraints else "hard"
             estimator = "on" if sc.controller.estimator is not None else "off"
+            checked = "on" if sc.controller.check_midpoints else "off"
             for solver in solvers:
                 for qp in (qps or [None]) if solver in QP_BACKENDS else [None]:
                     parts = (
@@ -152,6 +159,7 @@ def run_benchmark(
                         constraints,
                         plant,
                         f"est{estimator}",
+                        f"mid{checked}",
                         solver,
                     )
                     label = "-".join(parts + ((qp,) if qp else ()))
@@ -164,19 +172,13 @@ def run_benchmark(
                         "plant": plant,
                         "constraints": constraints,
                         "estimator": estimator,
+                        "midpoints": checked,
                         "qp": qp or "-",
                     }
                     rows.append({**row, **extra})
+    variant = ("scenario", "collision", "situation", "constraints", "plant", "estimator", "midpoints")
     for row in rows:
-        ref = [
-            r
-            for r in rows
-            if all(
-                r[k] == row[k]
-                for k in ("scenario", "collision", "situation", "constraints", "plant", "estimator")
-            )
-            and r["solver"] == "ipopt"
-        ]
+        ref = [r for r in rows if all(r[k] == row[k] for k in variant) and r["solver"] == "ipopt"]
         row["speed-up"] = f"{ref[0]['median ms'] / row['median ms']:.1f}x" if ref else "-"
     return rows
 
@@ -255,6 +257,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         ("--constraints", ["soft", "hard"], "state constraints softened by slacks or hard (default: soft)"),
         ("--estimator", ["off", "on"], "the load estimator off or on (default: the scenario's)"),
         ("--qp", ["auto", "daqp", "hpipm"], "the QP solvers of sqp and rti, one row each (default: auto)"),
+        (
+            "--midpoints",
+            ["off", "on"],
+            "speed bounds checked in the middle of every RK4 substep as well, off or on (default: the "
+            "scenario's controller.check_midpoints)",
+        ),
     )
     for flag, choices, text in variants:
         dest = "parametric" if flag == "--situation" else flag[2:]
@@ -288,6 +296,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     parametric = None if args.parametric is None else [v == "parameters" for v in args.parametric]
     softness = None if args.constraints is None else [v == "soft" for v in args.constraints]
     estimators = None if args.estimator is None else [v == "on" for v in args.estimator]
+    midpoints = None if args.midpoints is None else [v == "on" for v in args.midpoints]
     rows = run_benchmark(
         args.scenarios,
         args.solvers,
@@ -299,6 +308,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         softness,
         estimators,
         args.qp,
+        midpoints,
     )
     print(format_table(rows))
     if args.json:

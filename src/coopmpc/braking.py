@@ -95,7 +95,7 @@ class Braking:
 class Followed:
     """Where a sequence of inputs led from a state on the model (:meth:`Brake.follow`): the
     states and the inputs applied, the smallest relative margin of any state constraint along
-    the way (substeps included; negative: violated) and its row, the smallest over the first
+    the way (check points included; negative: violated) and its row, the smallest over the first
     sample, and the samples that kept every bound (all of them, if every one did)."""
 
     states: np.ndarray
@@ -144,14 +144,14 @@ class Brake:
 
     def _interval(self, x: np.ndarray, u: np.ndarray, t: float) -> tuple[np.ndarray, float, int]:
         """One sample from x with u on the model: the next state, and the smallest relative
-        margin of any state constraint at its substeps and its end, with its row."""
+        margin of any state constraint at its check points and its end, with its row."""
         ocp = self.ocp
         s, cs = ocp.situation, ocp.current_state_set
-        h, substeps = ocp.h, ocp.config.rk_substeps
+        h, checks = ocp.h, ocp.config.checks
         x_next, x_sub = (np.array(a) for a in ocp.F(x, u, s.theta))
         worst, row = np.inf, 0
         for j, xs in enumerate([*x_sub.T, x_next.ravel()]):
-            tau = t + (j + 1) / substeps * h
+            tau = t + (j + 1) / checks * h
             env = obstacle_env(s.obstacle_center + tau * s.obstacle_velocity, s.obstacle_shape)
             margins = cs.margins(cs(xs, env))
             k = int(np.nanargmin(margins)) if np.any(np.isfinite(margins)) else 0
@@ -198,7 +198,7 @@ class Brake:
         predicted stop at ``rate``, followed on to the horizon if it ended sooner), if it
         solved (with or without slack: its bounds are the tightened ones, by the backoff and
         the error margin) and every state constraint holds within its real bounds on the
-        model along the plan (the substeps included); else None. On random paper-2 scenes its
+        model along the plan (the check points included); else None. On random paper-2 scenes its
         softened plans kept 1.9 % of a clearance where every rate's stop crossed it."""
         ocp = self.ocp
         if self._stop_ocp is None:

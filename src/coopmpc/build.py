@@ -294,6 +294,7 @@ def build(scenario: Scenario) -> Problem:
         h=ctrl.h,
         intervals=ctrl.intervals,
         rk_substeps=ctrl.rk_substeps,
+        midpoints=ctrl.check_midpoints,
         input_set=ctrl.input_set,
         collision=ctrl.collision,
         barrier=ctrl.collision_decay is not None,

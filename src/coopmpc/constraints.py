@@ -169,6 +169,12 @@ class ConstraintSet:
         hi[fin_hi] -= backoff * np.where(hi[fin_hi] == 0, 1.0, np.abs(hi[fin_hi]))
         return lo, hi
 
+    def rows_function(self, rows: tuple[int, ...]) -> ca.Function:
+        """g(x, env)[rows] alone, inlined: only what those rows depend on is evaluated."""
+        x, env = (ca.SX.sym(self.function.name_in(k), self.function.size1_in(k)) for k in range(2))
+        g = self.function(x, env)[list(rows)]
+        return ca.Function(f"{self.function.name()}_rows", [x, env], [g], ["x", "env"], ["g"])
+
     def margins(self, g: np.ndarray) -> np.ndarray:
         """Each row's relative distance to its nearer bound (:func:`relative_margins`)."""
         return relative_margins(g, self.lower, self.upper)

@@ -20,7 +20,8 @@ Zhang and Sreenath, "Safety-critical MPC with discrete-time control barrier
 functions", 2021). It implies ``h >= 0`` at every node and limits the speed of
 approach to an obstacle to what the short horizon can still brake; without it
 (``null``) the plain ``h(x_k) >= 0`` of the paper is used. The path constraints are
-also checked at the interior RK4 substep states, and tightened by ``backoff``.
+also checked at the interior RK4 substep states (and in the middle of every substep with
+``OcpConfig.midpoints``), and tightened by ``backoff``.
 
 Terminal cost ``V = e^T P e`` with P either the discrete Riccati matrix of the system
 linearised at the goal (``P: riccati``, see :func:`riccati_terminal_weight`), or as
@@ -66,11 +67,17 @@ from coopmpc.object import OBJECT_PARAMETERS
 from coopmpc.system import System
 
 
-def rk4_step(f: ca.Function, h: float, substeps: int, sym: type = ca.SX) -> ca.Function:
+def rk4_step(
+    f: ca.Function, h: float, substeps: int, sym: type = ca.SX, midpoints: bool = False
+) -> ca.Function:
     """F(x, u) -> (x_next, x_sub): the state after h under constant u by ``substeps`` RK4 steps.
 
-    ``x_sub`` (nx x substeps-1) holds the states at the interior substep ends, where
-    the OCP checks the path constraints between the shooting nodes as well. With
+    ``x_sub`` holds the states at the interior substep ends (nx x substeps-1), where the OCP
+    checks the path constraints between the shooting nodes as well; with ``midpoints`` also
+    the state in the middle of every substep, in time order (nx x 2 substeps-1: the check
+    points ``j h / (2 substeps)``, j = 1..2 substeps - 1), by the cubic Hermite interpolant of
+    the substep's ends and their derivatives, ``(x_a + x_b) / 2 + dt / 8 (f(x_a) - f(x_b))``
+    (one more evaluation of f per interval, for the derivative at its end). With
     ``sym=ca.MX`` f stays a function call, so derivatives of F are chained through
     the derivatives of f instead of being expanded (much smaller generated code).
     Inputs of f after ``(x, u)`` (the parameters theta of ``System.f_param``) are passed on.
@@ -79,16 +86,19 @@ def rk4_step(f: ca.Function, h: float, substeps: int, sym: type = ca.SX) -> ca.F
     u = sym.sym("u", f.size1_in(1))
     extra = [sym.sym(f.name_in(k), f.size1_in(k)) for k in range(2, f.n_in())]
     dt = h / substeps
-    xk = x
+    xk, k1 = x, f(x, u, *extra)
     interior = []
     for j in range(substeps):
-        k1 = f(xk, u, *extra)
         k2 = f(xk + dt / 2 * k1, u, *extra)
         k3 = f(xk + dt / 2 * k2, u, *extra)
         k4 = f(xk + dt * k3, u, *extra)
-        xk = xk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x_end = xk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        k1_end = f(x_end, u, *extra) if midpoints or j < substeps - 1 else None
+        if midpoints:
+            interior.append((xk + x_end) / 2 + dt / 8 * (k1 - k1_end))
         if j < substeps - 1:
-            interior.append(xk)
+            interior.append(x_end)
+        xk, k1 = x_end, k1_end
     x_sub = ca.horzcat(*interior) if interior else sym.zeros(x.shape[0], 0)
     names = ["x", "u"] + [f.name_in(k) for k in range(2, f.n_in())]
     return ca.Function("F", [x, u, *extra], [xk, x_sub], names, ["x_next", "x_sub"])
@@ -210,8 +220,10 @@ class OcpLayout:
 @dataclass(frozen=True)
 class RowBlock:
     """Consecutive constraint rows of one stage: ``tag`` (``zero``: equalities, ``torque``,
-    ``node``: plain state rows, ``barrier``, ``terminal``), the RK4 substep ``j`` they are
-    evaluated at (``j = substeps``: the next node), and a name and kind per row."""
+    ``node``: plain state rows, ``midpoint``: the speed rows in the middle of a substep,
+    ``barrier``, ``terminal``), the check point ``j`` of the interval
+    they are evaluated at (:attr:`OcpConfig.checks`; ``j = checks``: the next node), and a name
+    and kind per row."""
 
     tag: str
     j: int
@@ -251,7 +263,7 @@ class SoftConstraints:
             for block in ocp._stage_blocks(k):
                 of_state = block.state_rows or (-1,) * len(block.names)  # -1: the terminal set
                 for name, kind, i in zip(block.names, block.kinds, of_state, strict=True):
-                    if block.tag in ("node", "barrier", "terminal"):
+                    if block.tag in ("node", "midpoint", "barrier", "terminal"):
                         if block.tag == "terminal":
                             sides = [-1]
                         elif block.tag == "barrier" or kind in LOWER_BOUNDED_KINDS:
@@ -315,7 +327,11 @@ class OcpConfig:
     ``h(x_{k+1}) >= (1 - gamma) h(x_k)`` (gamma a runtime parameter) instead of ``h >= 0``.
     ``parametric``: False compiles the situation in as constants (a new compile per value).
     ``soft``: the state constraints get slack variables with an exact l1 penalty
-    (:class:`SoftConstraints`); False keeps them hard only.
+    (:class:`SoftConstraints`); False keeps them hard only. ``midpoints``: the speed bounds
+    are checked in the middle of every RK4 substep as well (:func:`rk4_step`). A speed is
+    one integral from the input: when a new input turns it, it can peak between two substep
+    ends beyond its bound unseen (on a random paper-2 scene by 0.045 %). The positions,
+    clearances and determinants, two integrals away, are smooth on that scale.
     """
 
     h: float
@@ -329,6 +345,12 @@ class OcpConfig:
     terminal_alpha: float | None = None
     parametric: bool = True
     soft: bool = True
+    midpoints: bool = False
+
+    @property
+    def checks(self) -> int:
+        """The check points of the path constraints per interval (the last is the next node)."""
+        return self.rk_substeps * (2 if self.midpoints else 1)
 
 
 @dataclass(frozen=True)
@@ -457,7 +479,7 @@ class OptimalControlProblem:
         self.h, self.N = config.h, config.intervals
         nx, nu, N = system.nx, system.nu, self.N
         self.layout = OcpLayout(nx, nu, N)
-        self.F = rk4_step(system.f_param, self.h, config.rk_substeps)
+        self.F = rk4_step(system.f_param, self.h, config.rk_substeps, midpoints=config.midpoints)
         env0 = obstacle_env(situation.obstacle_center, situation.obstacle_shape)
         self.state_set: ConstraintSet = state_set or state_constraints(
             system, self.obstacle_names, situation.limits, config.collision, env0
@@ -467,6 +489,11 @@ class OptimalControlProblem:
             [config.barrier and k in COLLISION_KINDS for k in self.state_set.kinds], bool
         )
         self._blocks: dict[int, list[RowBlock]] = {}  # _stage_blocks, per stage (the structure)
+        # the rows checked in the middle of every RK4 substep (config.midpoints): the speed bounds
+        self._midpoint_rows = tuple(
+            i for i, kind in enumerate(self.state_set.kinds) if config.midpoints and kind == "velocity"
+        )
+        self.midpoint_constraints = self.state_set.rows_function(self._midpoint_rows)
         self._sources: dict[str, np.ndarray] | None = None  # _bound_sources (the structure)
         self._tightened: dict[float, tuple] = {}  # _state_bounds: per backoff, for the bounds in force
         self.soft = SoftConstraints(self) if config.soft else None
@@ -688,9 +715,10 @@ class OptimalControlProblem:
     def _stage_blocks(self, k: int) -> list[RowBlock]:
         """The constraint rows of stage k in their order (the structure, no expressions).
 
-        Stage k < N: the gap, ``x_0 - x(t_i)`` (k = 0), the torques, then at every RK4
-        substep j = 1..substeps of the interval (j = substeps is the node x_{k+1}, predicted as
-        F(x_k, u_k)) the plain state rows and the barrier rows; the last stage ends with the
+        Stage k < N: the gap, ``x_0 - x(t_i)`` (k = 0), the torques, then at every RK4 substep
+        end (j = checks is the node x_{k+1}, predicted as F(x_k, u_k)) the plain state rows and
+        the barrier rows, and with ``midpoints`` the speed rows at every substep's middle
+        (check points j = 1..checks in time order); the last stage ends with the
         terminal set. Every row depends on (x_k, u_k) only; stage N has none.
         """
         if k in self._blocks:
@@ -698,7 +726,7 @@ class OptimalControlProblem:
         if k == self.N:
             return []
         nx, cs, cfg = self.system.nx, self.state_set, self.config
-        substeps = cfg.rk_substeps
+        checks = cfg.checks
         plain = [i for i in range(len(cs.kinds)) if not self._barrier[i]]
         barrier = [i for i in range(len(cs.kinds)) if self._barrier[i]]
         blocks = [RowBlock("zero", 0, [f"gap {k}"] * nx, ["gap"] * nx)]
@@ -711,9 +739,11 @@ class OptimalControlProblem:
                     "torque", 0, [f"{n} at t+{k * self.h:.3g} s" for n in names], ["torque"] * len(names)
                 )
             )
-        for j in range(1, substeps + 1):
-            at = f"at t+{(k + j / substeps) * self.h:.3g} s"
-            for tag, rows, label in (("node", plain, ""), ("barrier", barrier, " (barrier)")):
+        per_end = (("node", plain, ""), ("barrier", barrier, " (barrier)"))
+        per_middle = (("midpoint", list(self._midpoint_rows), ""),)
+        for j in range(1, checks + 1):
+            at = f"at t+{(k + j / checks) * self.h:.3g} s"
+            for tag, rows, label in per_middle if self._is_midpoint(j) else per_end:
                 if rows:
                     names = [f"{cs.names[i]}{label} {at}" for i in rows]
                     blocks.append(RowBlock(tag, j, names, [cs.kinds[i] for i in rows], tuple(rows)))
@@ -733,12 +763,15 @@ class OptimalControlProblem:
         with ``gap_k = x_{k+1} - F(x_k, u_k)`` and ``c_k`` the rows of :meth:`_stage_blocks`,
         functions of ``(x_k, u_k)`` only: the path constraints of the interval's substeps and
         of the next node as predicted, and the barrier rows ``h(x_sub_j) - (1 - gamma_j) h(x_k)``
-        (``gamma_j = 1 - (1 - gamma)^(j / substeps)``). Returns
+        (``gamma_j = 1 - (1 - gamma)^(j / checks)``). Returns
         ``(nlp, lbg, ubg, equality, ng_stage)`` with ``ng_stage[k] = len(c_k)`` (0 for k = N)
         and the current bounds.
         """
         nx, N, cfg = self.system.nx, self.N, self.config
-        F = self.F if sym is ca.SX else rk4_step(self.system.f_param, self.h, cfg.rk_substeps, sym)
+        if sym is ca.SX:
+            F = self.F
+        else:
+            F = rk4_step(self.system.f_param, self.h, cfg.rk_substeps, sym, cfg.midpoints)
         layout = layout or self.layout
         W = sym.sym("w", layout.nw)
         p_in = sym.sym("p", self.params.size)
@@ -754,11 +787,11 @@ class OptimalControlProblem:
         plain = np.nonzero(~self._barrier)[0].tolist()
         barrier = np.nonzero(self._barrier)[0].tolist()
         g_fn = self.state_set.function
-        substeps = cfg.rk_substeps
+        checks = cfg.checks
         rows, ng_stage, J = [], [], 0
         for k in range(N):
             x_next, x_sub = F(Xs[k], Us[k], theta)
-            states = [x_sub[:, j] for j in range(substeps - 1)] + [x_next]
+            states = [x_sub[:, j] for j in range(checks - 1)] + [x_next]
             h_now = g_fn(Xs[k], P_.obstacle_env(p, k * self.h))[barrier] if barrier else None
             stage = []
             for block in self._stage_blocks(k):
@@ -769,12 +802,16 @@ class OptimalControlProblem:
                 elif block.tag == "terminal":
                     eN = x_next - x_ref[:, N]
                     expr = eN.T @ Pm @ eN
+                elif block.tag == "midpoint":
+                    env = P_.obstacle_env(p, (k + block.j / checks) * self.h)
+                    expr = self.midpoint_constraints(states[block.j - 1], env)
                 else:
-                    g_j = g_fn(states[block.j - 1], P_.obstacle_env(p, (k + block.j / substeps) * self.h))
+                    env = P_.obstacle_env(p, (k + block.j / checks) * self.h)
+                    g_j = g_fn(states[block.j - 1], env)
                     if block.tag == "node":
                         expr = g_j[plain]
-                    else:  # the barrier over the fraction j / substeps of the interval
-                        gamma_j = 1 - (1 - gamma) ** (block.j / substeps)
+                    else:  # the barrier over the fraction j / checks of the interval
+                        gamma_j = 1 - (1 - gamma) ** (block.j / checks)
                         expr = g_j[barrier] - (1 - gamma_j) * h_now
                 stage.append(expr)
             rows += stage
@@ -826,7 +863,7 @@ class OptimalControlProblem:
         lo, hi = src["lower"].copy(), src["upper"].copy()
         rows, index = src["state_rows"], src["state_index"]
         lo[rows], hi[rows] = s_lo[index], s_hi[index]
-        # the barrier rows over the fraction j / substeps of the interval: gamma_j h(x_k) below
+        # the barrier rows over the fraction j / checks of the interval: gamma_j h(x_k) below
         lo[src["barrier_rows"]] *= 1 - (1 - s.gamma) ** src["barrier_share"]
         rows = src["torque_rows"]
         lo[rows], hi[rows] = self.torque_lower[src["torque_index"]], self.torque_upper[src["torque_index"]]
@@ -835,11 +872,11 @@ class OptimalControlProblem:
     def _bound_sources(self) -> dict[str, np.ndarray]:
         """Where each transcription row takes its bounds from (the structure, built once): the
         state rows' entries of the state set (``state_rows``, ``state_index``), the barrier
-        rows' substep fractions j / substeps, the torque rows' entries, and the fixed bounds of
+        rows' fractions j / checks of the interval, the torque rows' entries, and the fixed bounds of
         the others (the gaps and the initial state at zero, the terminal set below alpha)."""
         if self._sources is not None:
             return self._sources
-        substeps = self.config.rk_substeps
+        checks = self.config.checks
         state_rows, state_index, barrier_rows, barrier_share, torque_rows, torque_index = (
             [] for _ in range(6)
         )
@@ -849,12 +886,12 @@ class OptimalControlProblem:
                 size = len(block.names)
                 rows = list(range(start, start + size))
                 lo, hi = np.zeros(size), np.zeros(size)
-                if block.tag in ("node", "barrier"):
+                if block.tag in ("node", "midpoint", "barrier"):
                     state_rows += rows
                     state_index += block.state_rows
                     if block.tag == "barrier":
                         barrier_rows += rows
-                        barrier_share += [block.j / substeps] * size
+                        barrier_share += [block.j / checks] * size
                 elif block.tag == "torque":
                     torque_rows += rows
                     torque_index += range(size)
@@ -895,11 +932,16 @@ class OptimalControlProblem:
             lbw[self.layout.u_index(k)], ubw[self.layout.u_index(k)] = u_lo, u_hi
         self.lbw, self.ubw = lbw, ubw
 
+    def _is_midpoint(self, j: int) -> bool:
+        """Whether check point j (1..checks) of an interval is a substep's middle."""
+        return self.config.midpoints and j % 2 == 1
+
     def interval_constraints(self) -> ca.Function:
         """c(x, u, p): the path constraints over one interval run from (x, u).
 
-        The state constraints at the interior substeps and at F(x, u) (the obstacles
-        where they will be then), and the torques: what the plant meets over the next
+        The state constraints at the interior substep ends and at F(x, u) (the obstacles
+        where they will be then), the speed rows in the substeps' middles with
+        ``midpoints``, and the torques: what the plant meets over the next
         sampling period if the prediction model is exact. A solver whose plan is only
         approximately admissible (``rti``) checks its first input with it, against
         :meth:`interval_bounds`.
@@ -909,11 +951,11 @@ class OptimalControlProblem:
         theta = p[self.params["theta"]]
         x_next, x_sub = self.F(x, u, theta)
         states = [x_sub[:, j] for j in range(x_sub.shape[1])] + [x_next]
-        substeps = len(states)
-        rows = [
-            self.state_set.function(s, self.params.obstacle_env(p, (j + 1) / substeps * self.h))
-            for j, s in enumerate(states)
-        ]
+        rows = []
+        for j, state in enumerate(states, start=1):
+            env = self.params.obstacle_env(p, j / len(states) * self.h)
+            g = self.midpoint_constraints if self._is_midpoint(j) else self.state_set.function
+            rows.append(g(state, env))
         if self.torque_set is not None:
             rows.append(self.torque_set.function(x, u))
         return ca.Function("interval_constraints", [x, u, p], [ca.vertcat(*rows)], ["x", "u", "p"], ["c"])
@@ -922,8 +964,9 @@ class OptimalControlProblem:
         """Bounds of :meth:`interval_constraints`: the state bounds tightened by ``margin``
         (as ``backoff``, plainly: collisions as h >= 0, no barrier), and the torques'."""
         lo, hi = self._state_bounds(margin)
-        states = self.config.rk_substeps
-        lows, highs = [lo] * states, [hi] * states
+        mid = list(self._midpoint_rows)
+        points = [mid if self._is_midpoint(j) else slice(None) for j in range(1, self.config.checks + 1)]
+        lows, highs = [lo[rows] for rows in points], [hi[rows] for rows in points]
         if self.torque_set is not None:
             lows.append(self.torque_lower)
             highs.append(self.torque_upper)

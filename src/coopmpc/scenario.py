@@ -378,6 +378,11 @@ class ControllerSpec(Strict):
     duration: float = Field(gt=0, description="closed-loop simulated time [s]")
     weights: Weights
     rk_substeps: int = Field(2, ge=1, le=50)
+    check_midpoints: bool = Field(
+        False,
+        description="check the path constraints in the middle of every RK4 substep as well (the cubic "
+        "Hermite interpolant of its ends), where a speed that turns between two substep ends peaks unseen",
+    )
     input_set: Literal["box", "torque"] = "box"
     solver: str = "ipopt"
     solver_options: dict[str, Any] = {}
