@@ -22,6 +22,8 @@ docs/guide.md): a scene where the planner finds no way is not run (outcome "no p
 reason the planner's), and the summary adds the planner's success rate, the share of the
 planned scenes that reached the goal, and the planning and optimisation times (median, p95).
 The scenes are the same with and without the guide (one generator, one seed).
+``--set KEY=VALUE`` (repeatable, values as YAML) changes every scene's scenario alike, for
+instance ``--set controller.check_midpoints=true``; the scenes drawn are the same.
 ``--against ROWS.json [...]`` compares with other studies of the same scenes (rows.json
 files, a later file's row of a scene replacing an earlier's, as re-runs do): only the
 summary; nothing is run when the rows come from ``--rows`` too, otherwise after the run.
@@ -39,6 +41,7 @@ import numpy as np
 
 import coopmpc
 from coopmpc.analysis import compute_metrics
+from coopmpc.cli import key_value_pairs
 from coopmpc.files import write_text_atomic
 from coopmpc.guide import NoPathError
 from coopmpc.scenario import ScenarioError
@@ -118,6 +121,13 @@ def main() -> int:
     )
     parser.add_argument("--duration", type=float, help="simulated time per scene (default: the team's)")
     parser.add_argument("--guide", action="store_true", help="run every scene with the global guide")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change every scene's scenario (repeatable; values as YAML), e.g. controller.rk_substeps=4",
+    )
     parser.add_argument("--out", type=Path, help="keep every run's result and the rows (rows.json) here")
     parser.add_argument(
         "--rows", type=Path, nargs="+", help="summarise these rows.json files instead of running"
@@ -126,6 +136,12 @@ def main() -> int:
         "--against", type=Path, nargs="+", help="rows.json of a study of the same scenes to compare with"
     )
     args = parser.parse_args()
+    try:
+        changes = key_value_pairs(args.set, "--set", "controller.check_midpoints=true")
+        for team in args.team if changes else []:
+            coopmpc.load_scenario(team).with_changes(changes)  # checked before any scene is run
+    except (ValueError, ScenarioError) as e:
+        parser.error(str(e))
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = _merged(args.rows) if args.rows else []
@@ -140,6 +156,8 @@ def main() -> int:
             wall = time.perf_counter()
             if args.guide:
                 sc = sc.with_changes({"controller.guide": {}})
+            if changes:
+                sc = sc.with_changes(changes)
             goal = np.asarray(sc.object_pose_des[:2]) - np.asarray(sc.object_pose0[:2])
             base = {
                 "team": team,

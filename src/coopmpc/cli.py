@@ -20,7 +20,7 @@ from coopmpc import __version__
 log = logging.getLogger("coopmpc.cli")
 
 
-def _pairs(pairs: list[str], flag: str, example: str) -> dict:
+def key_value_pairs(pairs: list[str], flag: str, example: str) -> dict:
     """``KEY=VALUE`` command-line pairs, each value read as YAML (true, 1e-6, [1, 2], ...)."""
     import yaml
 
@@ -58,8 +58,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from coopmpc.solvers import validate_options
 
     scenario = load_scenario(args.scenario)
-    options = _pairs(args.option, "--option", "compile=true")
-    plant = _pairs(args.plant, "--plant", "object.mass=0.52")
+    options = key_value_pairs(args.option, "--option", "compile=true")
+    plant = key_value_pairs(args.plant, "--plant", "object.mass=0.52")
     if plant:
         scenario = scenario.with_changes({f"plant.{k}": v for k, v in plant.items()})
     if args.estimate and scenario.controller.estimator is None:
