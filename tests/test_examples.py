@@ -79,7 +79,8 @@ def test_the_cluttered_example_plans_its_way_round(tmp_path):
 
 def test_the_moving_obstacle_example_replans_in_the_loop(tmp_path):
     """examples/moving-obstacle.yaml: the rover meets the reference, a replan is asked from the
-    loop, and its kinematic reference is taken while the loop runs on (paced as in real time)."""
+    loop, and its kinematic reference is taken while the loop runs on (paced by the planning's
+    CPU time, so whatever else shares the machine)."""
     import coopmpc
 
     sc = coopmpc.load_scenario(str(EXAMPLES / "moving-obstacle.yaml"))
@@ -88,7 +89,7 @@ def test_the_moving_obstacle_example_replans_in_the_loop(tmp_path):
     replans = result.meta["guide"]["replans"]
     assert replans and replans[0]["reason"].startswith("rover moved onto the reference")
     first = replans[0]
-    assert first["taken"] and first["t_kinematic"] - first["t_asked"] >= first["wall_kinematic"]
+    assert first["taken"] and first["t_kinematic"] - first["t_asked"] >= first["cpu_kinematic"]
     taken = [r["t_taken"] for r in result.meta["guide"]["references"]]
     assert taken[0] == 0.0 and taken[1] == first["t_kinematic"]
 

@@ -315,11 +315,12 @@ def test_a_paced_replan_is_taken_no_earlier_than_its_planning_took(paper1, refer
     finally:
         guide.close()
     event = guide.events[-1]
-    assert event["taken"] and event["wall_optimised"] > 0.1
-    # each answer taken at the first sample whose simulated time since the ask covers its wall time
+    assert event["taken"] and event["cpu_optimised"] > 0.1
+    # each answer taken at the first sample whose simulated time since the ask covers its
+    # planning's CPU time (what a core of its own would take), however long it waited for it
     for key in ("kinematic", "optimised"):
         waited = event[f"t_{key}"] - event["t_asked"]
-        assert event[f"wall_{key}"] <= waited + 1e-9 < event[f"wall_{key}"] + 2 * guide.h
+        assert event[f"cpu_{key}"] <= waited + 1e-9 < event[f"cpu_{key}"] + 2 * guide.h
     assert guide.taken_at == [0.0, event["t_kinematic"], event["t_optimised"]]
 
 

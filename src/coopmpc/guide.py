@@ -35,6 +35,7 @@ import os
 import signal
 import time
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -557,17 +558,19 @@ def optimise_reference(
 
 
 def _planning_child(conn, ctx: GuideContext, x: np.ndarray, centers: np.ndarray | None) -> None:
-    """In a forked process: plan and send the reference (or why not) back, then leave at once."""
+    """In a forked process: plan and send the reference (or why not) back, each answer with the
+    process's CPU time then (it starts at zero with the fork), then leave at once."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         kinematic = kinematic_reference(ctx, plan_path(ctx, x, centers), x)
-        conn.send(("kinematic", kinematic))  # at once: a guide to follow while it is optimised
-        conn.send(("ok", optimise_reference(ctx, kinematic, x, centers)))
+        # at once: a guide to follow while it is optimised
+        conn.send(("kinematic", kinematic, time.process_time()))
+        conn.send(("ok", optimise_reference(ctx, kinematic, x, centers), time.process_time()))
     except NoPathError as e:
-        conn.send(("no path", str(e)))
+        conn.send(("no path", str(e), time.process_time()))
     except Exception as e:  # noqa: BLE001 - any failure goes back as a message
-        conn.send(("failed", f"{type(e).__name__}: {e}"))
+        conn.send(("failed", f"{type(e).__name__}: {e}", time.process_time()))
     conn.close()
     os._exit(0)
 
@@ -585,25 +588,37 @@ class PlanningJob:
         self.conn, child = fork.Pipe(duplex=False)
         self.process = fork.Process(target=_planning_child, args=(child, ctx, x.copy(), centers), daemon=True)
         self.process.start()
+        self.started = time.perf_counter()
         child.close()
         self.done = False  # the last answer has come
 
-    def receive(self, wait: float = 0.0) -> tuple[str, Any] | None:
-        """The next answer, ``(status, value)`` with status ``kinematic``, ``ok`` (the optimised
-        reference), ``no path`` or ``failed`` (a message); None if none came within ``wait`` s."""
+    def receive(self, wait: float = 0.0) -> tuple[str, Any, float] | None:
+        """The next answer, ``(status, value, cpu)`` with status ``kinematic``, ``ok`` (the
+        optimised reference), ``no path`` or ``failed`` (a message), and the planning's CPU
+        time when it was sent [s]; None if none came within ``wait`` s."""
         if self.done or not self.conn.poll(wait):
             return None
         try:
-            status, value = self.conn.recv()
+            status, value, cpu = self.conn.recv()
         except EOFError:
-            status, value = "failed", "the planning process ended without an answer"
+            status, value, cpu = "failed", "the planning process ended without an answer", self.cpu_time()
         self.done = status != "kinematic"
-        return status, value
+        return status, value, cpu
+
+    def cpu_time(self) -> float:
+        """The planning process's CPU time so far [s]: what planning on a core of its own would
+        have taken, whatever else shares the machine (from ``/proc``; where there is none, the
+        wall time since it started)."""
+        try:
+            fields = Path(f"/proc/{self.process.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+        except (OSError, ValueError, IndexError):
+            return time.perf_counter() - self.started
 
     def result(self) -> Reference:
         """The optimised reference (waits for it); :class:`NoPathError` when no way was found."""
         while True:
-            status, value = self.receive(wait=None)
+            status, value, _ = self.receive(wait=None)
             if status != "kinematic":
                 break
         self.cancel()
@@ -639,9 +654,10 @@ class Guide:
     ``events`` lists the replans (sample time asked, why, when taken, planning figures).
 
     ``paced``: in a simulation, a replan is taken no earlier in simulated time than its planning
-    took in wall time, and the simulation waits while it runs ahead of the wall clock: the loop
-    sees the replan when a controller running in real time would (the simulator sets it). In a
-    loop of your own, which runs in real time, leave it off: a replan is taken once it is ready.
+    took in CPU time, and the simulation waits while the planning has used less: the loop sees
+    the replan when a controller running in real time, its planner on a core of its own, would,
+    whatever else shares the machine (the simulator sets it). In a loop of your own, which runs
+    in real time, leave it off: a replan is taken once it is ready.
     """
 
     LAG = 0.2  # m of lag at which the reference's clock starts waiting for the team
@@ -662,7 +678,8 @@ class Guide:
         self.events: list[dict[str, Any]] = []
         self.references: list[Reference] = [reference]
         self._job: tuple[PlanningJob, int, float] | None = None  # the job, its sample, its wall start
-        self._inbox: list[tuple[float, str, Any]] = []  # answers come, not yet due (wall s, status, value)
+        # answers come, not yet due: (wall s since the ask, status, value, planning CPU s)
+        self._inbox: list[tuple[float, str, Any, float]] = []
         self.taken_at = [0.0]  # simulated time each reference was taken at
         self._planned_centers = ocp.situation.obstacle_center.copy()
         pairs = collision_pairs(ctx.system.n_agents, len(ctx.obstacle_names))  # the first rows of X
@@ -730,7 +747,7 @@ class Guide:
         self._job = (PlanningJob(self.ctx, x, centers), self.k, time.perf_counter())
         self.events.append({"t_asked": self.k * self.h, "reason": reason})
 
-    def _answers(self) -> list[tuple[str, Any]]:
+    def _answers(self) -> list[tuple[float, str, Any, float]]:
         """The answers of the replan in flight to act on now (see ``paced``), in order."""
         job, k0, wall0 = self._job
         simulated = (self.k - k0) * self.h
@@ -739,10 +756,10 @@ class Guide:
             if answer is not None:
                 self._inbox.append((time.perf_counter() - wall0, *answer))
                 continue
-            if not self.paced or time.perf_counter() - wall0 >= simulated:
+            if not self.paced or job.cpu_time() >= simulated:
                 break
-            job.conn.poll(0.01)  # the simulation is ahead of the wall clock: wait for the planner
-        due = [a for a in self._inbox if not self.paced or a[0] <= simulated]
+            job.conn.poll(0.01)  # the planning has used less than the simulated time: wait for it
+        due = [a for a in self._inbox if not self.paced or a[3] <= simulated]
         self._inbox = self._inbox[len(due) :]
         return due
 
@@ -753,12 +770,12 @@ class Guide:
             return
         job, k0, _ = self._job
         event = self.events[-1]
-        for wall, status, value in self._answers():
+        for wall, status, value, cpu in self._answers():
             t = self.k * self.h
             if status in ("kinematic", "ok"):
                 self._take(value, x, (self.k - k0) * self.h)
                 key = "kinematic" if status == "kinematic" else "optimised"
-                event.update({f"t_{key}": t, f"wall_{key}": wall, "taken": True})
+                event.update({f"t_{key}": t, f"wall_{key}": wall, f"cpu_{key}": cpu, "taken": True})
                 if status == "ok":
                     event.update({k: v for k, v in value.info.items() if k != "path"})
             else:
