@@ -493,7 +493,9 @@ class OptimalControlProblem:
         self._midpoint_rows = tuple(
             i for i, kind in enumerate(self.state_set.kinds) if config.midpoints and kind == "velocity"
         )
-        self.midpoint_constraints = self.state_set.rows_function(self._midpoint_rows)
+        self.midpoint_constraints = (
+            self.state_set.rows_function(self._midpoint_rows) if config.midpoints else None
+        )
         self._sources: dict[str, np.ndarray] | None = None  # _bound_sources (the structure)
         self._tightened: dict[float, tuple] = {}  # _state_bounds: per backoff, for the bounds in force
         self.soft = SoftConstraints(self) if config.soft else None
