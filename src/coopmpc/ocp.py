@@ -804,13 +804,12 @@ class OptimalControlProblem:
                 elif block.tag == "terminal":
                     eN = x_next - x_ref[:, N]
                     expr = eN.T @ Pm @ eN
-                elif block.tag == "midpoint":
-                    env = P_.obstacle_env(p, (k + block.j / checks) * self.h)
-                    expr = self.midpoint_constraints(states[block.j - 1], env)
                 else:
-                    env = P_.obstacle_env(p, (k + block.j / checks) * self.h)
-                    g_j = g_fn(states[block.j - 1], env)
-                    if block.tag == "node":
+                    at = (states[block.j - 1], P_.obstacle_env(p, (k + block.j / checks) * self.h))
+                    g_j = self.midpoint_constraints(*at) if block.tag == "midpoint" else g_fn(*at)
+                    if block.tag == "midpoint":  # the speed rows alone
+                        expr = g_j
+                    elif block.tag == "node":
                         expr = g_j[plain]
                     else:  # the barrier over the fraction j / checks of the interval
                         gamma_j = 1 - (1 - gamma) ** (block.j / checks)
