@@ -160,6 +160,58 @@ def test_failed_solves_near_the_sphere_brake_without_collision(paper1, rates, by
     assert by <= chosen
 
 
+def closed_loop_margins(c, ctrl, samples: int) -> tuple[np.ndarray, list]:
+    """The smallest relative margin of every state constraint over each sample on the plant
+    (10 recorded points each), and the StepInfo of every sample."""
+    from coopmpc.simulation import Plant
+
+    plant = Plant(c.system)
+    cs, env = ctrl.ocp.current_state_set, ctrl.ocp.current_state_set.env0
+    x, margins, infos = c.x0.copy(), [], []
+    for k in range(samples):
+        info = ctrl.step(x)
+        _, xs = plant.step(x, info.u, 0.1 * k, 0.1)
+        margins.append(min(float(np.nanmin(cs.margins(cs(xi, env)))) for xi in xs))
+        infos.append(info)
+        x = xs[-1]
+    return np.array(margins), infos
+
+
+@pytest.mark.parametrize("check_stop", [False, True], ids=["unchecked", "checked"])
+def test_a_checked_stop_is_there_when_the_solves_fail(paper1, check_stop):
+    """From t = 3 s every solve fails, and the brake has a single rate, 1/s, which takes the
+    team about 8 s to rest (and no braking OCP). Unchecked, the plans before drove where that
+    stop crosses a bound; checked (``check_stop``), every plan whose next state had no stop
+    that comes to rest within 10 s inside every bound was refused and the team braked
+    instead, so when the solves fail the stop keeps every bound on the plant."""
+    ocp = paper1.ocp()
+    backend = FailingBackend(make_backend("rti", ocp, {"compile": False}), first=31)
+    ctrl = Controller(ocp, backend, check_stop=check_stop)
+    ctrl.brake = Brake(ocp, rates=(1.0,), rest_within=10.0)
+    ctrl.brake.planned_stop = lambda x, stop, rate: None
+    margins, infos = closed_loop_margins(paper1, ctrl, 60)
+    refused = [i for i in infos if "refused" in i.diagnosis]
+    if not check_stop:
+        assert margins.min() < 0 and not refused
+        return
+    assert margins.min() > 0
+    assert refused and all(i.fallback and not i.success for i in refused)
+    assert all("refused: no stop" in i.diagnosis["status"] for i in refused)
+    assert sum(not i.fallback for i in infos[:30]) >= 5  # the team did move
+
+
+def test_stop_after_at_rest_and_too_fast(paper1):
+    """Holding at rest leaves a state at rest, a stop in itself; at 2.5 m/s against speed
+    bounds of 1 m/s no stop keeps them, and the speed bound is named."""
+    ocp = paper1.ocp()
+    brake = Brake(ocp)
+    kept, nearest, margin = brake.stop_after(paper1.x0, np.asarray(ocp.u_hold, float))
+    assert kept and margin >= 0 and nearest in ocp.current_state_set.names
+    x = fast_state(paper1, 2.5)
+    kept, nearest, margin = brake.stop_after(x, brake.law(x, 4.0))
+    assert not kept and margin < 0 and "speed bound" in nearest
+
+
 def test_a_fallback_is_diagnosed_in_the_result(paper1):
     """A solver that never finishes in time (a 0.1 ms limit): every sample brakes, the team stays
     at rest, and the result names the first failure with the solver's status and the nearest

@@ -22,12 +22,21 @@ controller's OCP, same horizon, constraints, bounds and margins, with the cost o
 the team is (:func:`braking_situation`). Its first input is applied if its plan keeps every
 state constraint within its real bounds on the model over the horizon (slack on the tightened
 bounds allowed); otherwise the rates decide as above.
+
+A stop is sought only once a solve failed, so nothing above ensures that one exists then:
+a plan can lead, sample by sample, into a state no stop keeps inside the bounds (an arm
+driven toward its singularity, a joint too fast to slow before its bound), and a rescue
+that runs out of time leaves the controller there. :meth:`Brake.stop_after` checks, before
+a plan's first input is applied, that from the state it leads to some rate's stop keeps
+every bound (the controller's ``check_stop``); a plan that fails the check is not applied,
+and the team brakes from where it is, which the check at the sample before found it could.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import partial
 
 import numpy as np
 
@@ -40,6 +49,8 @@ RATES = (0.5, 1.0, 2.0, 4.0)  # 1/s
 #: the braking OCP's weight on the object's velocity (stage and terminal, per (m/s)^2 and
 #: (rad/s)^2), and the share of the controller's input weights it keeps
 STOP_WEIGHT, STOP_INPUT_SHARE = 100.0, 1e-3
+#: the object's speed (norm of its velocity, m/s and rad/s) below which a stop is at rest
+REST_SPEED = 1e-4
 
 
 def braking_situation(situation: Situation, system: System, x: np.ndarray) -> Situation:
@@ -115,9 +126,12 @@ class Brake:
         rates: tuple[float, ...] = RATES,
         horizon: float = 2.0,
         time_limit: float | None = None,
+        rest_within: float = 5.0,
     ) -> None:
         self.ocp, self.rates, self.horizon, self.time_limit = ocp, rates, horizon, time_limit
+        self.rest_within = rest_within
         self._stop_ocp: BrakingOcp | None = None  # built at the first sample that needs it
+        self._kept_rate = rates[0]  # the rate whose stop :meth:`stop_after` found last
 
     def law(self, x: np.ndarray, rate: float) -> np.ndarray:
         """The braking input at state x for decay rate ``rate``, in U."""
@@ -159,9 +173,9 @@ class Brake:
                 worst, row = float(margins[k]), k
         return x_next.ravel(), worst, row
 
-    def _steps(self) -> int:
-        """The samples a predicted stop is followed for."""
-        return max(1, int(round(self.horizon / self.ocp.h)))
+    def _steps(self, seconds: float | None = None) -> int:
+        """The samples a predicted stop is followed for (``horizon``, or ``seconds``)."""
+        return max(1, int(round((self.horizon if seconds is None else seconds) / self.ocp.h)))
 
     def follow(
         self,
@@ -169,18 +183,19 @@ class Brake:
         inputs: Callable[[np.ndarray], np.ndarray] | np.ndarray,
         steps: int,
         until_rest: bool = False,
+        t0: float = 0.0,
     ) -> Followed:
-        """Where ``inputs`` lead from state x on the model over ``steps`` samples (the OCP's
-        RK4 step, obstacles moving as predicted): a feedback law (state -> input) or a
-        sequence of inputs, with ``until_rest`` stopping early once the team is at rest or
-        the state is no longer finite."""
+        """Where ``inputs`` lead from state x at time ``t0`` from now on the model over
+        ``steps`` samples (the OCP's RK4 step, obstacles moving as predicted): a feedback law
+        (state -> input) or a sequence of inputs, with ``until_rest`` stopping early once the
+        team is at rest or the state is no longer finite."""
         ocp = self.ocp
         m = ocp.system.m
         worst, row, first, inside = np.inf, 0, np.nan, steps
         states, applied = [np.asarray(x, float)], []
         for step in range(steps):
             u = inputs(x) if callable(inputs) else np.asarray(inputs[step], float)
-            x, margin, k = self._interval(x, u, step * ocp.h)
+            x, margin, k = self._interval(x, u, t0 + step * ocp.h)
             states.append(x)
             applied.append(u)
             if step == 0:
@@ -189,7 +204,7 @@ class Brake:
                 worst, row = margin, k
             if not margin >= 0 and inside == steps:
                 inside = step
-            if until_rest and (not np.all(np.isfinite(x)) or np.linalg.norm(x[m : 2 * m]) < 1e-4):
+            if until_rest and (not np.all(np.isfinite(x)) or np.linalg.norm(x[m : 2 * m]) < REST_SPEED):
                 break
         return Followed(np.array(states), np.array(applied), worst, row, first, inside)
 
@@ -223,6 +238,27 @@ class Brake:
         """The stop the braking law at ``rate`` predicts from x, followed until the team is
         at rest or for ``horizon`` seconds."""
         return self.follow(x, lambda xk: self.law(xk, rate), self._steps(), until_rest=True)
+
+    def stop_after(self, x: np.ndarray, u: np.ndarray) -> tuple[bool, str, float]:
+        """Whether applying u at state x for one sample leaves a state from which some rate's
+        stop comes to rest within ``rest_within`` seconds keeping every state constraint
+        within its real bounds on the model all the way (the sample itself included, at its
+        check points), trying first the rate that did last; and the nearest constraint (name,
+        relative margin) along the sample and the stop found, or the last stop tried."""
+        ocp = self.ocp
+        m, names = ocp.system.m, ocp.current_state_set.names
+        x_next, first, first_row = self._interval(x, u, 0.0)
+        if not (first >= 0 and np.all(np.isfinite(x_next))):
+            return False, names[first_row], first
+        order = (self._kept_rate, *(r for r in self.rates if r != self._kept_rate))
+        steps = self._steps(self.rest_within)
+        for rate in order:
+            stop = self.follow(x_next, partial(self.law, rate=rate), steps, until_rest=True, t0=ocp.h)
+            worst, row = (first, first_row) if first <= stop.worst else (stop.worst, stop.row)
+            if stop.worst >= 0 and np.linalg.norm(stop.states[-1][m : 2 * m]) < REST_SPEED:
+                self._kept_rate = rate
+                return True, names[row], worst
+        return False, names[row], worst
 
     def choose(self, x: np.ndarray, plan_input: np.ndarray | None = None) -> Braking:
         """The braking action whose predicted stop keeps the nearest constraint furthest inside.

@@ -78,6 +78,7 @@ class Problem:
     error_margin: tuple[float, int, float] = (2.0, 50, 0.05)  # the controller's PredictionErrorMargin
     estimator: EstimatorSettings | None = None  # the controller's LoadEstimator (None: none)
     guide: GuideSettings | None = None  # the global guide (None: regulation to the goal)
+    check_stop: bool = False  # the controller's check of a stop after each plan's first input
 
     def ocp(self) -> OptimalControlProblem:
         """A new optimal control problem of this problem (its own copy of the situation)."""
@@ -326,6 +327,7 @@ def build(scenario: Scenario) -> Problem:
         error_margin=(ctrl.error_margin.factor, ctrl.error_margin.window, ctrl.error_margin.initial),
         estimator=_estimator_settings(scenario),
         guide=_guide_settings(scenario),
+        check_stop=ctrl.check_stop,
     )
     check_physics(problem)
     interrupts.check()  # a signal CasADi swallowed in its symbolic work stops the build here

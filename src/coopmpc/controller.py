@@ -145,6 +145,11 @@ class Controller:
     the terminal weight follow the estimated load.
     ``guide``: a :class:`~coopmpc.guide.Guide` whose reference the cost tracks over the
     horizon (set before each solve); None regulates to the goal.
+    ``check_stop``: a solved plan's first input is applied only if the state it leads to (on
+    the model) still has a braking stop that keeps every bound
+    (:meth:`~coopmpc.braking.Brake.stop_after`); otherwise the team brakes from where it is
+    (a fallback, ``diagnosis['refused']`` naming the nearest constraint). A rescue that
+    fails later, for instance cut by a time limit, then finds a stop.
     """
 
     def __init__(
@@ -154,9 +159,11 @@ class Controller:
         error_margin: tuple[float, int, float] = (2.0, 50, 0.05),
         estimator: LoadEstimator | None = None,
         guide: Guide | None = None,
+        check_stop: bool = False,
     ) -> None:
         self.ocp = ocp
         self.backend = backend
+        self.check_stop = check_stop
         self.brake = Brake(ocp, time_limit=getattr(backend, "time_limit", None))
         self.margin = PredictionErrorMargin(ocp, *error_margin)
         self.estimator = estimator
@@ -263,15 +270,22 @@ class Controller:
         solved = (sol.success or sol.softened) and bool(np.all(np.isfinite(u)))
         if solved:
             self.plan, self.lam, self.plan_age = sol.w, sol.lam_g, 0
+        status, refused = sol.status, None
+        if solved and self.check_stop and np.all(np.isfinite(x)):
+            kept, nearest, margin = self.brake.stop_after(x, u)
+            if not kept:
+                refused = {"nearest": nearest, "margin": margin}
+                status = f"{sol.status}; refused: no stop from the state it leads to keeps every bound"
+        applied = solved and refused is None
         info = StepInfo(
             u,
-            sol.status,
-            sol.success and solved,
-            not solved,
+            status,
+            sol.success and applied,
+            not applied,
             sol.solve_time,
             sol.iterations,
             sol.objective,
-            softened=sol.softened and solved,
+            softened=sol.softened and applied,
             slack=sol.max_slack,
             reference_time=np.nan if tau is None else tau,
             prep_time=prep_time,
@@ -280,7 +294,9 @@ class Controller:
             self._applied(x, info, start)
             return info
         info.diagnosis = self.diagnose(x, sol)
-        if not solved:
+        if refused is not None:
+            info.diagnosis["status"], info.diagnosis["refused"] = status, refused
+        if not applied:
             if np.all(np.isfinite(x)):
                 braking = self.brake.choose(x, u)
                 info.u = braking.u

@@ -383,6 +383,12 @@ class ControllerSpec(Strict):
         description="check the path constraints in the middle of every RK4 substep as well (the cubic "
         "Hermite interpolant of its ends), where a speed that turns between two substep ends peaks unseen",
     )
+    check_stop: bool = Field(
+        False,
+        description="apply a plan's first input only if the state it leads to still has a braking stop "
+        "that keeps every bound (on the model); otherwise brake now, so that a later failed or "
+        "time-limited solve finds a stop",
+    )
     input_set: Literal["box", "torque"] = "box"
     solver: str = "ipopt"
     solver_options: dict[str, Any] = {}

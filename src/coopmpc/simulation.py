@@ -453,7 +453,7 @@ def _run(
         )
         estimator = LoadEstimator(ocp, problem.estimator, compiled.compile, compiled.wait_for_compiler)
     guide = None if reference is None else Guide(context, ocp, reference, paced=True)
-    controller = Controller(ocp, backend, problem.error_margin, estimator, guide)
+    controller = Controller(ocp, backend, problem.error_margin, estimator, guide, problem.check_stop)
     interrupts.check()  # a signal CasADi swallowed while building (an nlpsol's set-up) stops here
     truth = problem.plant
     plant = make_plant(truth, system, problem.situation.theta)

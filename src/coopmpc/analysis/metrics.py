@@ -135,6 +135,9 @@ def first_failure(result: Result) -> str | None:
         line += "; relaxed: " + ", ".join(f"{n} ({100 * v:.2g} %)" for n, v in d["relaxed"][:2])
     if d.get("nearest"):
         line += "; nearest: " + ", ".join(f"{n} ({100 * v:.2g} %)" for n, v in d["nearest"][:2])
+    if d.get("refused"):
+        refused = d["refused"]
+        line += f"; nearest along its stop: {refused['nearest']} ({100 * refused['margin']:.2g} %)"
     if d.get("brake"):
         rate, by = d["brake"]["rate"], d["brake"].get("by", "law" if d["brake"]["rate"] else "plan")
         line += {
