@@ -200,16 +200,21 @@ def test_a_checked_stop_is_there_when_the_solves_fail(paper1, check_stop):
     assert sum(not i.fallback for i in infos[:30]) >= 5  # the team did move
 
 
-def test_stop_after_at_rest_and_too_fast(paper1):
-    """Holding at rest leaves a state at rest, a stop in itself; at 2.5 m/s against speed
-    bounds of 1 m/s no stop keeps them, and the speed bound is named."""
+def test_stop_after_needs_a_stop_that_comes_to_rest(paper1):
+    """Holding at rest leaves a state at rest, a stop in itself. Moving at 0.5 m/s, inside
+    the speed bounds, the stop at 4/s comes to rest in time; a rate of 0.02/s does not come
+    to rest within ``rest_within`` and is no stop. A state already beyond a bound (2.5 m/s
+    against 1 m/s) is not checked: it counts as kept, with that bound named."""
     ocp = paper1.ocp()
     brake = Brake(ocp)
     kept, nearest, margin = brake.stop_after(paper1.x0, np.asarray(ocp.u_hold, float))
     assert kept and margin >= 0 and nearest in ocp.current_state_set.names
+    x = fast_state(paper1, 0.5)
+    assert brake.stop_after(x, brake.law(x, 4.0))[0]
+    assert not Brake(ocp, rates=(0.02,)).stop_after(x, brake.law(x, 0.02))[0]
     x = fast_state(paper1, 2.5)
     kept, nearest, margin = brake.stop_after(x, brake.law(x, 4.0))
-    assert not kept and margin < 0 and "speed bound" in nearest
+    assert kept and margin < 0 and "speed bound" in nearest
 
 
 def test_a_fallback_is_diagnosed_in_the_result(paper1):

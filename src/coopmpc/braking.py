@@ -27,9 +27,10 @@ A stop is sought only once a solve failed, so nothing above ensures that one exi
 a plan can lead, sample by sample, into a state no stop keeps inside the bounds (an arm
 driven toward its singularity, a joint too fast to slow before its bound), and a rescue
 that runs out of time leaves the controller there. :meth:`Brake.stop_after` checks, before
-a plan's first input is applied, that from the state it leads to some rate's stop keeps
-every bound (the controller's ``check_stop``); a plan that fails the check is not applied,
-and the team brakes from where it is, which the check at the sample before found it could.
+a plan's first input is applied, that from the state it leads to some rate's stop comes to
+rest inside every bound (the controller's ``check_stop``); a plan that fails the check is
+not applied, and the team brakes from where it is, which the check at the sample before
+found it could.
 """
 
 from __future__ import annotations
@@ -244,9 +245,18 @@ class Brake:
         stop comes to rest within ``rest_within`` seconds keeping every state constraint
         within its real bounds on the model all the way (the sample itself included, at its
         check points), trying first the rate that did last; and the nearest constraint (name,
-        relative margin) along the sample and the stop found, or the last stop tried."""
+        relative margin) along the sample and the stop found, or the last stop tried.
+
+        A state x already beyond a bound (a plant that left the model) is not checked: no
+        input keeps what is lost, and the softened plan is the one that returns fastest. It
+        counts as kept, with that bound as the nearest."""
         ocp = self.ocp
-        m, names = ocp.system.m, ocp.current_state_set.names
+        m, cs = ocp.system.m, ocp.current_state_set
+        names, s = cs.names, ocp.situation
+        now = cs.margins(cs(x, obstacle_env(s.obstacle_center, s.obstacle_shape)))
+        if np.nanmin(now) < 0:
+            k = int(np.nanargmin(now))
+            return True, names[k], float(now[k])
         x_next, first, first_row = self._interval(x, u, 0.0)
         if not (first >= 0 and np.all(np.isfinite(x_next))):
             return False, names[first_row], first
