@@ -223,3 +223,39 @@ def test_ipopt_retries_on_the_exact_hessian_where_l_bfgs_ends_without_a_solution
     late = out_of_time.solve(x0, guess, None)
     assert late.status == "Maximum_WallTime_Exceeded"  # not retried
     assert not make_backend("ipopt", ocp, {}, time_limit=1.0).retry  # default: off under a time limit
+
+
+def test_rti_cold_start_cut_by_its_time_limit_goes_on_at_the_next_sample(monkeypatch):
+    """paper-1's cold start (19 SQP iterations), on a clock that advances one unit per reading
+    and a time limit of 5 units (5 SQP iterations): each call ends at the limit, and the next
+    goes on from the iterate it left (not from the guess it is given) until an iterate meets
+    every constraint. The calls' iterations add up to fewer than two uncut cold starts', and
+    that plan is a success (suboptimal MPC: feasible, improved by the samples after)."""
+    from types import SimpleNamespace
+
+    from coopmpc.solvers import sqp
+
+    sc = case("paper-1")
+    ocp = sc.ocp()
+    x0, guess = sc.x0, ocp.initial_guess(sc.x0)
+    uncut = make_backend("rti", ocp).solve(x0, guess, None)
+    assert uncut.success and uncut.status == "converged"
+    clock = iter(range(10**9))
+    monkeypatch.setattr(sqp, "time", SimpleNamespace(perf_counter=lambda: float(next(clock))))
+    rti = make_backend("rti", ocp, {}, time_limit=5.0)
+    starts, converge = [], rti.converge
+    monkeypatch.setattr(
+        rti, "converge", lambda x, w, start, *a: starts.append(w.copy()) or converge(x, w, start, *a)
+    )
+    sols = []
+    for _ in range(50):
+        sols.append(rti.solve(x0, guess, None))
+        if sols[-1].success:
+            break
+    cut, last = sols[:-1], sols[-1]
+    assert len(cut) >= 2 and all(s.status == "time limit" and not s.success for s in cut)
+    for before, start in zip(cut, starts[1:], strict=True):  # each call began where the last ended
+        np.testing.assert_array_equal(start, before.w)
+    assert last.success and last.status.startswith(("converged", "time limit: feasible iterate"))
+    assert sum(s.iterations for s in sols) <= 2 * uncut.iterations
+    assert rti.initialised

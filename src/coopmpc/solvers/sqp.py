@@ -17,7 +17,9 @@ softened QP): the option ``qp``.
 - ``rti`` takes one full SQP step per sample from the shifted previous solution,
   as acados' SQP_RTI: the *preparation* (linearisation at the shifted guess, and the
   condensing) does not need the new measurement, only the *feedback* (the QP) does;
-  both times are reported. The first call is solved to convergence (an initialisation), and every
+  both times are reported. The first call is solved to convergence (an initialisation; under a
+  time limit a feasible iterate will do, and one that is not goes on from where it was cut at
+  the next sample, while the controller brakes), and every
   iterate's constraint violation is checked: above ``violation_tol`` the step is
   reported as failed and the controller falls back.
 
@@ -464,9 +466,10 @@ class _SqpBase:
         decreases: the softened QPs, solved to HPIPM's tolerance against weights of rho, leave
         steps of 1e-4 that do not vanish).
 
-        At ``max_iter`` an iterate that meets every constraint (hard mode, feasible to
-        ``tol_violation``) is a success with the status ``max_iter: feasible iterate, not
-        optimal``: the loop applies it and improves it from the warm start (suboptimal MPC).
+        At ``max_iter`` or the time limit an iterate that meets every constraint (hard mode,
+        feasible to ``tol_violation``) is a success with the status ``max_iter: feasible
+        iterate, not optimal`` (``time limit: ...``): the loop applies it and improves it from
+        the warm start (suboptimal MPC).
         A cold start far from the goal can need more than 200 Gauss-Newton steps whose
         length shrinks only linearly while every iterate is already feasible (a paper-2
         random scene: steps of 3e-3 at iteration 200, violation 1e-9); failing there made
@@ -543,11 +546,11 @@ class _SqpBase:
         if elastic and g_new is not None:
             slack = ocp.soft.minimal(g_new, gn.lbg, gn.ubg, ocp.slack_scale)
         success = status == "converged"
-        if status == "max_iter" and not elastic and g_new is not None and feasible:
+        if status in ("max_iter", "time limit") and not elastic and g_new is not None and feasible:
             # suboptimal MPC: a plan that meets every constraint of the model is what the loop
             # needs (feasibility, not optimality, carries the guarantees); the next samples go
             # on improving it from the warm start
-            success, status = True, "max_iter: feasible iterate, not optimal"
+            success, status = True, f"{status}: feasible iterate, not optimal"
         return self.outcome(w, lam_g, success, status, qps, start, J, slack)
 
 
@@ -576,6 +579,7 @@ class RtiBackend(_SqpBase):
         self.last_preparation_time = float("nan")
         self._guess: np.ndarray | None = None  # the warm start of the prepared sample
         self._prepared: tuple | None = None  # (w, p, g, A, grad, the OCP's version) of its linearisation
+        self._cold: np.ndarray | None = None  # the cold start's iterate where the time limit cut it
 
     def prebuild(self) -> Backend | None:
         """Build now what is otherwise built at the first sample that needs it: the IPOPT rescue
@@ -647,8 +651,12 @@ class RtiBackend(_SqpBase):
             raise RuntimeError("rti: feedback() before prepare()")
         w_guess, self._guess = self._guess, None
         if not self.initialised:
-            sol = self.converge(x0, np.array(w_guess, float), start)
+            # a cold start cut by the time limit goes on from its iterate at the next sample
+            # (the team brakes meanwhile) instead of starting again from the guess
+            sol = self.converge(x0, np.array(w_guess if self._cold is None else self._cold, float), start)
             self.initialised = sol.success
+            cut = sol.status.startswith("time limit") and not sol.success and np.all(np.isfinite(sol.w))
+            self._cold = sol.w if cut else None
             self.last_feedback_time = time.perf_counter() - prep
             return sol
         gn, ocp, opt = self.gn, self.ocp, self.options
