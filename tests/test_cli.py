@@ -108,3 +108,17 @@ def test_the_files_solver_options_stay_with_its_solver(tmp_path):
     args = ["run", str(path), "--solver", "rti", "--duration", "0.1", "--out", str(tmp_path / "r"), "--quiet"]
     assert main([*args, "--no-plots"]) == 1  # ran (0.1 s does not converge), not rejected (2)
     assert "ipopt.tol" not in load_result(tmp_path / "r").meta["solver_options"]
+
+
+def test_run_sets_scenario_fields_and_rejects_one_that_does_not_exist(tmp_path, capsys):
+    """``--set`` changes the scenario as a file would (here the stop check and the horizon's
+    substeps, recorded in the result's scenario); a misspelt field is refused before the run."""
+    out = tmp_path / "run"
+    args = ["run", "paper-1", "--solver", "rti", "--duration", "0.2", "--out", str(out), "--quiet"]
+    args.append("--no-plots")
+    sets = ["--set", "controller.check_stop=true", "--set", "controller.rk_substeps=3"]
+    assert main([*args, *sets, "--option", "compile=false"]) in (0, 1)
+    controller = load_result(out).meta["scenario"]["controller"]
+    assert controller["check_stop"] is True and controller["rk_substeps"] == 3
+    assert main([*args, "--set", "controller.check_stops=true"]) == 2
+    assert "check_stops" in capsys.readouterr().err

@@ -59,9 +59,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     options = key_value_pairs(args.option, "--option", "compile=true")
+    changes = key_value_pairs(args.set, "--set", "controller.check_stop=true")
     plant = key_value_pairs(args.plant, "--plant", "object.mass=0.52")
-    if plant:
-        scenario = scenario.with_changes({f"plant.{k}": v for k, v in plant.items()})
+    changes.update({f"plant.{k}": v for k, v in plant.items()})
+    if changes:
+        scenario = scenario.with_changes(changes)
     if args.estimate and scenario.controller.estimator is None:
         scenario = scenario.with_changes({"controller.estimator": {}})
     if args.guide and scenario.controller.guide is None:
@@ -242,6 +244,14 @@ def main(argv: list[str] | None = None) -> int:
         metavar="KEY=VALUE",
         help="a solver option over the scenario's controller.solver_options (repeatable), "
         "e.g. --option compile=true",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a scenario field over the file's (repeatable; dotted path, values as YAML), e.g. "
+        "--set controller.check_stop=true --set controller.time_limit=0.1",
     )
     p.add_argument(
         "--plant",
