@@ -146,7 +146,7 @@ class Controller:
     ``guide``: a :class:`~coopmpc.guide.Guide` whose reference the cost tracks over the
     horizon (set before each solve); None regulates to the goal.
     ``check_stop``: a solved plan's first input is applied only if the state it leads to (on
-    the model) still has a braking stop that keeps every bound
+    the model) still has a braking stop that comes to rest inside every bound
     (:meth:`~coopmpc.braking.Brake.stop_after`); otherwise the team brakes from where it is
     (a fallback, ``diagnosis['refused']`` naming the nearest constraint). A rescue that
     fails later, for instance cut by a time limit, then finds a stop.
