@@ -132,7 +132,7 @@ class Brake:
         self.ocp, self.rates, self.horizon, self.time_limit = ocp, rates, horizon, time_limit
         self.rest_within = rest_within
         self._stop_ocp: BrakingOcp | None = None  # built at the first sample that needs it
-        self._kept_rate = rates[0]  # the rate whose stop :meth:`stop_after` found last
+        self._kept_rate = max(rates)  # the rate whose stop :meth:`stop_after` found last
 
     def law(self, x: np.ndarray, rate: float) -> np.ndarray:
         """The braking input at state x for decay rate ``rate``, in U."""
@@ -244,8 +244,9 @@ class Brake:
         """Whether applying u at state x for one sample leaves a state from which some rate's
         stop comes to rest within ``rest_within`` seconds keeping every state constraint
         within its real bounds on the model all the way (the sample itself included, at its
-        check points), trying first the rate that did last; and the nearest constraint (name,
-        relative margin) along the sample and the stop found, or the last stop tried.
+        check points), trying first the rate that did last, then the faster ones; and the
+        nearest constraint (name, relative margin) along the sample and the stop found, or the
+        last stop tried.
 
         A state x already beyond a bound (a plant that left the model) is not checked: no
         input keeps what is lost, and the softened plan is the one that returns fastest. It
@@ -260,7 +261,10 @@ class Brake:
         x_next, first, first_row = self._interval(x, u, 0.0)
         if not (first >= 0 and np.all(np.isfinite(x_next))):
             return False, names[first_row], first
-        order = (self._kept_rate, *(r for r in self.rates if r != self._kept_rate))
+        # whether some rate's stop does is the same in any order; the fastest come to rest
+        # soonest, so their stops are the shortest to follow
+        faster_first = sorted(self.rates, reverse=True)
+        order = (self._kept_rate, *(r for r in faster_first if r != self._kept_rate))
         steps = self._steps(self.rest_within)
         for rate in order:
             stop = self.follow(x_next, partial(self.law, rate=rate), steps, until_rest=True, t0=ocp.h)
