@@ -245,8 +245,9 @@ class Brake:
         stop comes to rest within ``rest_within`` seconds keeping every state constraint
         within its real bounds on the model all the way (the sample itself included, at its
         check points), trying first the rate that did last, then the faster ones; and the
-        nearest constraint (name, relative margin) along the sample and the stop found, or the
-        last stop tried.
+        nearest constraint (name, relative margin) along the sample and the stop found, or
+        along the stop that kept it furthest inside if none was found (a stop that kept every
+        bound but did not come to rest in time has a margin >= 0).
 
         A state x already beyond a bound (a plant that left the model) is not checked: no
         input keeps what is lost, and the softened plan is the one that returns fastest. It
@@ -266,13 +267,16 @@ class Brake:
         faster_first = sorted(self.rates, reverse=True)
         order = (self._kept_rate, *(r for r in faster_first if r != self._kept_rate))
         steps = self._steps(self.rest_within)
+        best = (-np.inf, first_row)  # the stop whose nearest constraint stayed furthest inside
         for rate in order:
             stop = self.follow(x_next, partial(self.law, rate=rate), steps, until_rest=True, t0=ocp.h)
             worst, row = (first, first_row) if first <= stop.worst else (stop.worst, stop.row)
             if stop.worst >= 0 and np.linalg.norm(stop.states[-1][m : 2 * m]) < REST_SPEED:
                 self._kept_rate = rate
                 return True, names[row], worst
-        return False, names[row], worst
+            if worst > best[0]:  # NaN never is
+                best = (worst, row)
+        return False, names[best[1]], float(best[0])
 
     def choose(self, x: np.ndarray, plan_input: np.ndarray | None = None) -> Braking:
         """The braking action whose predicted stop keeps the nearest constraint furthest inside.
