@@ -157,21 +157,31 @@ class Brake:
                 u = u_hold + 0.5 * (u - u_hold)
         return np.clip(u, ocp.u_lower, ocp.u_upper)
 
+    def _margin(self, x: np.ndarray, t: float) -> tuple[float, int]:
+        """The smallest relative margin of any state constraint at state x, ``t`` seconds from
+        now (obstacles moving as predicted), and its row."""
+        s, cs = self.ocp.situation, self.ocp.current_state_set
+        env = obstacle_env(s.obstacle_center + t * s.obstacle_velocity, s.obstacle_shape)
+        margins = cs.margins(cs(x, env))
+        k = int(np.nanargmin(margins)) if np.any(np.isfinite(margins)) else 0
+        return float(margins[k]), k
+
+    def _at_rest(self, x: np.ndarray) -> bool:
+        """Whether the object's speed at state x is below :data:`REST_SPEED`."""
+        m = self.ocp.system.m
+        return bool(np.linalg.norm(x[m : 2 * m]) < REST_SPEED)
+
     def _interval(self, x: np.ndarray, u: np.ndarray, t: float) -> tuple[np.ndarray, float, int]:
         """One sample from x with u on the model: the next state, and the smallest relative
         margin of any state constraint at its check points and its end, with its row."""
         ocp = self.ocp
-        s, cs = ocp.situation, ocp.current_state_set
         h, checks = ocp.h, ocp.config.checks
-        x_next, x_sub = (np.array(a) for a in ocp.F(x, u, s.theta))
+        x_next, x_sub = (np.array(a) for a in ocp.F(x, u, ocp.situation.theta))
         worst, row = np.inf, 0
         for j, xs in enumerate([*x_sub.T, x_next.ravel()]):
-            tau = t + (j + 1) / checks * h
-            env = obstacle_env(s.obstacle_center + tau * s.obstacle_velocity, s.obstacle_shape)
-            margins = cs.margins(cs(xs, env))
-            k = int(np.nanargmin(margins)) if np.any(np.isfinite(margins)) else 0
-            if not margins[k] >= worst:  # also catches NaN
-                worst, row = float(margins[k]), k
+            margin, k = self._margin(xs, t + (j + 1) / checks * h)
+            if not margin >= worst:  # also catches NaN
+                worst, row = margin, k
         return x_next.ravel(), worst, row
 
     def _steps(self, seconds: float | None = None) -> int:
@@ -191,7 +201,6 @@ class Brake:
         (state -> input) or a sequence of inputs, with ``until_rest`` stopping early once the
         team is at rest or the state is no longer finite."""
         ocp = self.ocp
-        m = ocp.system.m
         worst, row, first, inside = np.inf, 0, np.nan, steps
         states, applied = [np.asarray(x, float)], []
         for step in range(steps):
@@ -205,7 +214,7 @@ class Brake:
                 worst, row = margin, k
             if not margin >= 0 and inside == steps:
                 inside = step
-            if until_rest and (not np.all(np.isfinite(x)) or np.linalg.norm(x[m : 2 * m]) < REST_SPEED):
+            if until_rest and (not np.all(np.isfinite(x)) or self._at_rest(x)):
                 break
         return Followed(np.array(states), np.array(applied), worst, row, first, inside)
 
@@ -238,7 +247,7 @@ class Brake:
     def predict(self, x: np.ndarray, rate: float) -> Followed:
         """The stop the braking law at ``rate`` predicts from x, followed until the team is
         at rest or for ``horizon`` seconds."""
-        return self.follow(x, lambda xk: self.law(xk, rate), self._steps(), until_rest=True)
+        return self.follow(x, partial(self.law, rate=rate), self._steps(), until_rest=True)
 
     def stop_after(self, x: np.ndarray, u: np.ndarray) -> tuple[bool, str, float]:
         """Whether applying u at state x for one sample leaves a state from which some rate's
@@ -253,12 +262,10 @@ class Brake:
         input keeps what is lost, and the softened plan is the one that returns fastest. It
         counts as kept, with that bound as the nearest."""
         ocp = self.ocp
-        m, cs = ocp.system.m, ocp.current_state_set
-        names, s = cs.names, ocp.situation
-        now = cs.margins(cs(x, obstacle_env(s.obstacle_center, s.obstacle_shape)))
-        if np.nanmin(now) < 0:
-            k = int(np.nanargmin(now))
-            return True, names[k], float(now[k])
+        names = ocp.current_state_set.names
+        now, k = self._margin(x, 0.0)
+        if now < 0:
+            return True, names[k], now
         x_next, first, first_row = self._interval(x, u, 0.0)
         if not (first >= 0 and np.all(np.isfinite(x_next))):
             return False, names[first_row], first
@@ -271,7 +278,7 @@ class Brake:
         for rate in order:
             stop = self.follow(x_next, partial(self.law, rate=rate), steps, until_rest=True, t0=ocp.h)
             worst, row = (first, first_row) if first <= stop.worst else (stop.worst, stop.row)
-            if stop.worst >= 0 and np.linalg.norm(stop.states[-1][m : 2 * m]) < REST_SPEED:
+            if stop.worst >= 0 and self._at_rest(stop.states[-1]):
                 self._kept_rate = rate
                 return True, names[row], worst
             if worst > best[0]:  # NaN never is
