@@ -183,11 +183,12 @@ def test_a_checked_stop_is_there_when_the_solves_fail(paper1, check_stop):
     team about 8 s to rest (and no braking OCP). Unchecked, the plans before drove where that
     stop crosses a bound; checked (``check_stop``), every plan whose next state had no stop
     that comes to rest within 10 s inside every bound was refused and the team braked
-    instead, so when the solves fail the stop keeps every bound on the plant."""
+    instead (its stops bounded, as ``check_stop``'s are), so when the solves fail the stop
+    keeps every bound on the plant."""
     ocp = paper1.ocp()
     backend = FailingBackend(make_backend("rti", ocp, {"compile": False}), first=31)
     ctrl = Controller(ocp, backend, check_stop=check_stop)
-    ctrl.brake = Brake(ocp, rates=(1.0,), rest_within=10.0)
+    ctrl.brake = Brake(ocp, rates=(1.0,), rest_within=10.0, bounded=check_stop)
     ctrl.brake.planned_stop = lambda x, stop, rate: None
     margins, infos = closed_loop_margins(paper1, ctrl, 60)
     refused = [i for i in infos if "refused" in i.diagnosis]

@@ -39,11 +39,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import partial
 
+import daqp
 import numpy as np
 
-from coopmpc.constraints import obstacle_env
+from coopmpc.codegen import NumpyCall
+from coopmpc.constraints import OBSTACLE_ENV, bound_scale, obstacle_env, row_rates
 from coopmpc.ocp import OptimalControlProblem, Situation
 from coopmpc.solvers import Solution, make_backend
+from coopmpc.solvers.condensing import DAQP_INF
 from coopmpc.system import System
 
 RATES = (0.5, 1.0, 2.0, 4.0)  # 1/s
@@ -52,6 +55,89 @@ RATES = (0.5, 1.0, 2.0, 4.0)  # 1/s
 STOP_WEIGHT, STOP_INPUT_SHARE = 100.0, 1e-3
 #: the object's speed (norm of its velocity, m/s and rad/s) below which a stop is at rest
 REST_SPEED = 1e-4
+
+
+#: the share of a state row's bound size that a bounded stop keeps clear of the bound
+BOUND_RESERVE = 0.02
+
+
+@dataclass(frozen=True)
+class RowRates:
+    """The state rows g at one state, their bounds, and their rates as affine functions of the
+    object's acceleration a (:func:`~coopmpc.constraints.row_rates`): ``g' = dg + Dg a``, and
+    ``g'' = ddg + Ddg a`` for the rows marked ``second`` (all but the joint speeds)."""
+
+    g: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    dg: np.ndarray
+    Dg: np.ndarray
+    ddg: np.ndarray
+    Ddg: np.ndarray
+    second: np.ndarray
+
+
+def bounded_acceleration(
+    a: np.ndarray,
+    M: np.ndarray,
+    rows: RowRates,
+    rate: float,
+    inputs: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+) -> np.ndarray:
+    """The object's acceleration nearest to ``a`` (in the metric of the inertia M) whose
+    inputs ``u = B a + b`` lie in the box ``[u_lo, u_hi]`` (``inputs = (B, b, u_lo, u_hi)``,
+    hard) and under which the state rows keep their bounds (soft), one small QP:
+
+    - a row of the second order (a position, a clearance, a determinant) that approaches a
+      bound, room r > 0 and ``r' < 0``, must decelerate enough to stop short of the bound by
+      ``BOUND_RESERVE`` of its size: ``r'' >= r'^2 / (r - reserve)`` (the reserve at most half
+      the room), which keeps it half its room beyond the reserve while ``r''`` holds;
+    - a row of the first order (a joint speed) may approach its bound only as its room decays
+      at ``rate``: ``r' >= -rate r`` (a control barrier function).
+
+    A row whose room is gone already, or on which a cannot act, is left out. The state rows'
+    slack has an exact (l1) penalty of 1e6 times the inertia: none where the rows can all be
+    kept, and where they conflict the acceleration that breaks them least is taken. ``a`` itself when it keeps every row and its inputs the box;
+    ``a`` too when the QP fails (then the caller's clipping to U acts)."""
+    scale = bound_scale(rows.lower, rows.upper)
+    A_rows, need = [], []
+    for sign, bound in ((1.0, rows.lower), (-1.0, rows.upper)):
+        room = sign * (rows.g - bound)  # inf for a side with no bound
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(room) & (room > 0)
+        for k in np.flatnonzero(ok):
+            if rows.second[k]:
+                speed = sign * rows.dg[k]
+                if speed >= 0:
+                    continue
+                reserve = min(BOUND_RESERVE * scale[k], 0.5 * room[k])
+                row, b = sign * rows.Ddg[k], speed**2 / (room[k] - reserve) - sign * rows.ddg[k]
+            else:
+                row, b = sign * rows.Dg[k], -rate * room[k] - sign * rows.dg[k]
+            size = np.linalg.norm(row)
+            if size > 1e-9:
+                A_rows.append(row / size)
+                need.append(b / size)
+    B, b, u_lo, u_hi = inputs
+    u = B @ a + b
+    kept = not A_rows or np.all(np.array(A_rows) @ a >= need)
+    if kept and np.all(u >= u_lo) and np.all(u <= u_hi):
+        return a
+    n, nr = len(a), len(A_rows)
+    inertia = np.trace(M) / n
+    H = np.block([[M, np.zeros((n, nr))], [np.zeros((nr, n)), 1e-6 * inertia * np.eye(nr)]])
+    f = np.concatenate([-M @ a, np.full(nr, 1e6 * inertia)])  # l1: exact while it can be kept
+    A = np.vstack(
+        [
+            np.hstack([B, np.zeros((len(b), nr))]),  # the inputs in the box
+            np.hstack([np.reshape(A_rows, (nr, n)), np.eye(nr)]),  # the state rows, with slack
+            np.hstack([np.zeros((nr, n)), np.eye(nr)]),  # slack >= 0
+        ]
+    )
+    lo = np.concatenate([u_lo - b, need, np.zeros(nr)])
+    hi = np.concatenate([u_hi - b, np.full(2 * nr, np.inf)])
+    solution, _, flag, _ = daqp.solve(H, f, A, np.clip(hi, None, DAQP_INF), np.clip(lo, -DAQP_INF, None))
+    return np.asarray(solution[:n], float) if flag > 0 else a
 
 
 def braking_situation(situation: Situation, system: System, x: np.ndarray) -> Situation:
@@ -128,22 +214,55 @@ class Brake:
         horizon: float = 2.0,
         time_limit: float | None = None,
         rest_within: float = 5.0,
+        bounded: bool = False,
     ) -> None:
         self.ocp, self.rates, self.horizon, self.time_limit = ocp, rates, horizon, time_limit
-        self.rest_within = rest_within
+        self.rest_within, self.bounded = rest_within, bounded
         self._stop_ocp: BrakingOcp | None = None  # built at the first sample that needs it
+        self._row_rates: NumpyCall | None = None  # built at the first bounded braking input
         self._kept_rate = max(rates)  # the rate whose stop :meth:`stop_after` found last
 
-    def law(self, x: np.ndarray, rate: float) -> np.ndarray:
-        """The braking input at state x for decay rate ``rate``, in U."""
+    def law(self, x: np.ndarray, rate: float, t: float = 0.0) -> np.ndarray:
+        """The braking input at state x for decay rate ``rate``, in U; ``bounded``: with the
+        object's acceleration bent to keep the state bounds (:func:`bounded_acceleration`,
+        the obstacles ``t`` seconds from now)."""
         ocp, system = self.ocp, self.ocp.system
         m = system.m
         v = x[m : 2 * m]
         M, C, g, G, _ = (np.array(a) for a in system.coupled_param(x, ocp.situation.theta))
-        wrench = g.ravel() + C @ v - rate * (M @ v)
         G_pinv_T = G @ np.linalg.inv(G.T @ G)
+        a = -rate * v
+        if self.bounded:  # u = G_pinv_T (g + C v) + G_pinv_T M a
+            inputs = (G_pinv_T @ M, G_pinv_T @ (g.ravel() + C @ v), ocp.u_lower, ocp.u_upper)
+            a = self._bounded(x, a, M, rate, t, inputs)
+        wrench = g.ravel() + C @ v + M @ a
         u_hold, u = G_pinv_T @ g.ravel(), G_pinv_T @ wrench
         return self.into_input_set(x, u_hold, u)
+
+    def _bounded(
+        self,
+        x: np.ndarray,
+        a: np.ndarray,
+        M: np.ndarray,
+        rate: float,
+        t: float,
+        inputs: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    ) -> np.ndarray:
+        """The object's acceleration nearest to ``a`` that keeps the state bounds and the
+        inputs in the box (:func:`bounded_acceleration`), the obstacles ``t`` seconds from now."""
+        ocp, s = self.ocp, self.ocp.situation
+        cs = ocp.current_state_set
+        if self._row_rates is None:
+            self._row_rates = NumpyCall(row_rates(cs, ocp.system))
+        centers = s.obstacle_center + t * s.obstacle_velocity
+        env = obstacle_env(centers, s.obstacle_shape)
+        env_rate = np.zeros_like(env)
+        for z, velocity in enumerate(np.reshape(s.obstacle_velocity, (-1, 3))):
+            env_rate[OBSTACLE_ENV * z : OBSTACLE_ENV * z + 3] = velocity
+        g, dg, Dg, ddg, Ddg = self._row_rates(x, env, env_rate)
+        second = np.array([kind != "velocity" for kind in cs.kinds])
+        rows = RowRates(g, cs.lower, cs.upper, dg, Dg, ddg, Ddg, second)
+        return bounded_acceleration(a, M, rows, rate, inputs)
 
     def into_input_set(self, x: np.ndarray, u_hold: np.ndarray, u: np.ndarray) -> np.ndarray:
         """u inside U: clipped to the box; for a torque set, u_hold + a (u - u_hold) with the
@@ -198,13 +317,13 @@ class Brake:
     ) -> Followed:
         """Where ``inputs`` lead from state x at time ``t0`` from now on the model over
         ``steps`` samples (the OCP's RK4 step, obstacles moving as predicted): a feedback law
-        (state -> input) or a sequence of inputs, with ``until_rest`` stopping early once the
-        team is at rest or the state is no longer finite."""
+        (state, ``t=`` seconds from now -> input) or a sequence of inputs, with ``until_rest``
+        stopping early once the team is at rest or the state is no longer finite."""
         ocp = self.ocp
         worst, row, first, inside = np.inf, 0, np.nan, steps
         states, applied = [np.asarray(x, float)], []
         for step in range(steps):
-            u = inputs(x) if callable(inputs) else np.asarray(inputs[step], float)
+            u = inputs(x, t=t0 + step * ocp.h) if callable(inputs) else np.asarray(inputs[step], float)
             x, margin, k = self._interval(x, u, t0 + step * ocp.h)
             states.append(x)
             applied.append(u)
@@ -230,7 +349,9 @@ class Brake:
             self._stop_ocp = BrakingOcp(ocp, self.time_limit)
         states, inputs = stop.states[: ocp.N + 1], stop.inputs[: ocp.N]
         if len(inputs) < ocp.N:
-            rest = self.follow(states[-1], lambda xk: self.law(xk, rate), ocp.N - len(inputs))
+            rest = self.follow(
+                states[-1], partial(self.law, rate=rate), ocp.N - len(inputs), t0=len(inputs) * ocp.h
+            )
             states, inputs = np.vstack([states, rest.states[1:]]), np.vstack([inputs, rest.inputs])
         guess = ocp.layout.pack(states, inputs)
         if not np.all(np.isfinite(guess)):  # the law overflowed on the way (near a singularity)

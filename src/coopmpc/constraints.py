@@ -197,6 +197,31 @@ class ConstraintSet:
         return replace(self, lower=lower, upper=upper)
 
 
+def row_rates(cs: ConstraintSet, system: System) -> ca.Function:
+    """The state rows' time derivatives as affine functions of the object's acceleration a.
+
+    ``(x, env, env_rate) -> (g, dg, Dg, ddg, Ddg)`` with ``g' = dg + Dg a`` and, for a row that
+    does not depend on the object's velocity (every kind but the joint speeds),
+    ``g'' = ddg + Ddg a``: the state moves as ``x' = drift(x) + [0; a; 0]``
+    (:attr:`System.drift`) and the obstacles' centres at ``env_rate`` (their predicted velocity,
+    zero in the shape entries).
+    """
+    x, env, env_rate = system.x_sym, *(ca.SX.sym(n, cs.function.size1_in(1)) for n in ("env", "env_rate"))
+    m = system.m
+    v = x[m : 2 * m]
+    g = cs.function(x, env)
+    z, z_rate = ca.vertcat(x, env), ca.vertcat(system.drift(x), env_rate)
+    dg = ca.jtimes(g, z, z_rate)
+    ddg = ca.jtimes(dg, z, z_rate)
+    return ca.Function(
+        "row_rates",
+        [x, env, env_rate],
+        [g, dg, ca.jacobian(g, v), ddg, ca.jacobian(dg, v)],
+        ["x", "env", "env_rate"],
+        ["g", "dg", "Dg", "ddg", "Ddg"],
+    )
+
+
 def collision_pairs(n_agents: int, n_obstacles: int) -> list[tuple[str, int, int | None, int | None]]:
     """(kind, body a, body b, obstacle) for every constrained pair of Problem 1, items 1-3.
 

@@ -149,7 +149,9 @@ class Controller:
     the model) still has a braking stop that comes to rest inside every bound
     (:meth:`~coopmpc.braking.Brake.stop_after`); otherwise the team brakes from where it is
     (a fallback, ``diagnosis['refused']`` naming the nearest constraint). A rescue that
-    fails later, for instance cut by a time limit, then finds a stop.
+    fails later, for instance cut by a time limit, then finds a stop. Its stops are bounded
+    (``Brake(bounded=True)``): the braking law bends the object's deceleration to keep the
+    state bounds, so a plan that slides along a bound keeps a stop.
     """
 
     def __init__(
@@ -164,7 +166,7 @@ class Controller:
         self.ocp = ocp
         self.backend = backend
         self.check_stop = check_stop
-        self.brake = Brake(ocp, time_limit=getattr(backend, "time_limit", None))
+        self.brake = Brake(ocp, time_limit=getattr(backend, "time_limit", None), bounded=check_stop)
         self.margin = PredictionErrorMargin(ocp, *error_margin)
         self.estimator = estimator
         self.guide = guide

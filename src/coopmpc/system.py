@@ -384,6 +384,9 @@ class System:
         )
         self.energy = ca.Function("energy", [x], [E_n], ["x"], ["E"])
         self.qdot = ca.Function("qdot", [x], [f3], ["x"], ["qdot"])
+        #: x' with the object not accelerating: x' = drift(x) + [0; a; 0] for the object's
+        #: acceleration a (f's kinematic blocks f_1 and f_3)
+        self.drift = ca.Function("drift", [x], [ca.vertcat(f1, ca.DM.zeros(m), f3)], ["x"], ["xdot"])
         self.grasp_residual = ca.Function("grasp_residual", [x], [ca.vertcat(*residuals)], ["x"], ["r"])
         ee = [ca.vertcat(p, rotation_to_euler(R)) for p, R in zip(p_Es, R_Es, strict=False)]
         self.ee_pose = ca.Function("ee_pose", [q], [ca.horzcat(*ee).T], ["q"], ["pose"])
