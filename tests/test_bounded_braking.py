@@ -104,7 +104,8 @@ def test_bounded_acceleration_is_the_nearest_that_keeps_the_rows_and_the_box():
         )
         assert (out - a) @ M @ (out - a) <= ref.fun * (1 + 1e-6) + 1e-9
         kept = RowRates(rows.g, rows.lower, rows.upper, dg - [0, 1.0], Dg, ddg + [2.0, 0], Ddg, rows.second)
-        assert np.array_equal(bounded_acceleration(a, M, kept, rate, (B, b, np.full(6, -np.inf), np.full(6, np.inf))), a)
+        free = (B, b, np.full(6, -np.inf), np.full(6, np.inf))
+        assert np.array_equal(bounded_acceleration(a, M, kept, rate, free), a)
     assert feasible >= 6
 
 

@@ -97,8 +97,9 @@ def bounded_acceleration(
 
     A row whose room is gone already, or on which a cannot act, is left out. The state rows'
     slack has an exact (l1) penalty of 1e6 times the inertia: none where the rows can all be
-    kept, and where they conflict the acceleration that breaks them least is taken. ``a`` itself when it keeps every row and its inputs the box;
-    ``a`` too when the QP fails (then the caller's clipping to U acts)."""
+    kept, and where they conflict the acceleration that breaks them least is taken. ``a``
+    itself when it keeps every row and its inputs the box; ``a`` too when the QP fails (then
+    the caller's clipping to U acts)."""
     scale = bound_scale(rows.lower, rows.upper)
     A_rows, need = [], []
     for sign, bound in ((1.0, rows.lower), (-1.0, rows.upper)):
