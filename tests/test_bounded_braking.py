@@ -3,6 +3,8 @@ QP, and stops that keep the bounds where the plain law's cross them."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from helpers import case, consistent_state
@@ -87,6 +89,7 @@ def test_bounded_acceleration_is_the_nearest_that_keeps_the_rows_and_the_box():
             ddg,
             Ddg,
             np.array([True, False]),
+            np.array([1.0, 1.0]),  # the rows' bound sizes (bound_scale)
         )
         B, b = rng.normal(size=(6, n)), rng.normal(0, 0.1, 6)
         out = bounded_acceleration(a, M, rows, rate, (B, b, np.full(6, -3.0), np.full(6, 3.0)))
@@ -103,7 +106,7 @@ def test_bounded_acceleration_is_the_nearest_that_keeps_the_rows_and_the_box():
             lambda y, M=M, a=a: (y - a) @ M @ (y - a), out, constraints=cons, method="SLSQP", tol=1e-12
         )
         assert (out - a) @ M @ (out - a) <= ref.fun * (1 + 1e-6) + 1e-9
-        kept = RowRates(rows.g, rows.lower, rows.upper, dg - [0, 1.0], Dg, ddg + [2.0, 0], Ddg, rows.second)
+        kept = dataclasses.replace(rows, dg=dg - [0, 1.0], ddg=ddg + [2.0, 0])
         free = (B, b, np.full(6, -np.inf), np.full(6, np.inf))
         assert np.array_equal(bounded_acceleration(a, M, kept, rate, free), a)
     assert feasible >= 6

@@ -43,7 +43,7 @@ import daqp
 import numpy as np
 
 from coopmpc.codegen import NumpyCall
-from coopmpc.constraints import OBSTACLE_ENV, bound_scale, obstacle_env, row_rates
+from coopmpc.constraints import OBSTACLE_ENV, obstacle_env, row_rates
 from coopmpc.ocp import OptimalControlProblem, Situation
 from coopmpc.solvers import Solution, make_backend
 from coopmpc.solvers.condensing import DAQP_INF
@@ -75,6 +75,7 @@ class RowRates:
     ddg: np.ndarray
     Ddg: np.ndarray
     second: np.ndarray
+    scale: np.ndarray  # each row's bound size (bound_scale)
 
 
 def bounded_acceleration(
@@ -100,7 +101,7 @@ def bounded_acceleration(
     kept, and where they conflict the acceleration that breaks them least is taken. ``a``
     itself when it keeps every row and its inputs the box; ``a`` too when the QP fails (then
     the caller's clipping to U acts)."""
-    scale = bound_scale(rows.lower, rows.upper)
+    scale = rows.scale
     A_rows, need = [], []
     for sign, bound in ((1.0, rows.lower), (-1.0, rows.upper)):
         room = sign * (rows.g - bound)  # inf for a side with no bound
@@ -221,6 +222,7 @@ class Brake:
         self.rest_within, self.bounded = rest_within, bounded
         self._stop_ocp: BrakingOcp | None = None  # built at the first sample that needs it
         self._row_rates: NumpyCall | None = None  # built at the first bounded braking input
+        self._shapes: tuple[np.ndarray, np.ndarray] | None = None  # obstacle shapes, their env
         self._kept_rate = max(rates)  # the rate whose stop :meth:`stop_after` found last
 
     def law(self, x: np.ndarray, rate: float, t: float = 0.0) -> np.ndarray:
@@ -251,18 +253,14 @@ class Brake:
     ) -> np.ndarray:
         """The object's acceleration nearest to ``a`` that keeps the state bounds and the
         inputs in the box (:func:`bounded_acceleration`), the obstacles ``t`` seconds from now."""
-        ocp, s = self.ocp, self.ocp.situation
+        ocp = self.ocp
         cs = ocp.current_state_set
         if self._row_rates is None:
             self._row_rates = NumpyCall(row_rates(cs, ocp.system))
-        centers = s.obstacle_center + t * s.obstacle_velocity
-        env = obstacle_env(centers, s.obstacle_shape)
-        env_rate = np.zeros_like(env)
-        for z, velocity in enumerate(np.reshape(s.obstacle_velocity, (-1, 3))):
-            env_rate[OBSTACLE_ENV * z : OBSTACLE_ENV * z + 3] = velocity
+        env, env_rate = self._env(t)
         g, dg, Dg, ddg, Ddg = self._row_rates(x, env, env_rate)
         second = np.array([kind != "velocity" for kind in cs.kinds])
-        rows = RowRates(g, cs.lower, cs.upper, dg, Dg, ddg, Ddg, second)
+        rows = RowRates(g, cs.lower, cs.upper, dg, Dg, ddg, Ddg, second, cs.scale)
         return bounded_acceleration(a, M, rows, rate, inputs)
 
     def into_input_set(self, x: np.ndarray, u_hold: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -277,12 +275,26 @@ class Brake:
                 u = u_hold + 0.5 * (u - u_hold)
         return np.clip(u, ocp.u_lower, ocp.u_upper)
 
+    def _env(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The obstacles' env ``t`` seconds from now (moving as predicted) and its rate (their
+        velocities in the centres' entries); the shapes' inverses are formed once per shape."""
+        s = self.ocp.situation
+        shapes, centers = np.asarray(s.obstacle_shape, float), np.reshape(s.obstacle_center, (-1, 3))
+        if self._shapes is None or not np.array_equal(self._shapes[0], shapes):
+            env = obstacle_env(centers, shapes)
+            self._shapes = (shapes.copy(), env)
+        env, velocity = self._shapes[1].copy(), np.reshape(s.obstacle_velocity, (-1, 3))
+        env_rate = np.zeros_like(env)
+        for z in range(len(centers)):
+            env[OBSTACLE_ENV * z : OBSTACLE_ENV * z + 3] = centers[z] + t * velocity[z]
+            env_rate[OBSTACLE_ENV * z : OBSTACLE_ENV * z + 3] = velocity[z]
+        return env, env_rate
+
     def _margin(self, x: np.ndarray, t: float) -> tuple[float, int]:
         """The smallest relative margin of any state constraint at state x, ``t`` seconds from
         now (obstacles moving as predicted), and its row."""
-        s, cs = self.ocp.situation, self.ocp.current_state_set
-        env = obstacle_env(s.obstacle_center + t * s.obstacle_velocity, s.obstacle_shape)
-        margins = cs.margins(cs(x, env))
+        cs = self.ocp.current_state_set
+        margins = cs.margins(cs(x, self._env(t)[0]))
         k = int(np.nanargmin(margins)) if np.any(np.isfinite(margins)) else 0
         return float(margins[k]), k
 

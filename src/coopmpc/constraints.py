@@ -143,7 +143,8 @@ def relative_margins(g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.
 
 @dataclass(frozen=True)
 class ConstraintSet:
-    """g(x, env) with lower <= g <= upper; one name and kind per entry."""
+    """g(x, env) with lower <= g <= upper; one name and kind per entry (``scale``: each row's
+    :func:`bound_scale`)."""
 
     function: ca.Function
     lower: np.ndarray
@@ -154,6 +155,7 @@ class ConstraintSet:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_numeric", NumpyCall(self.function))
+        object.__setattr__(self, "scale", bound_scale(self.lower, self.upper))
 
     def __call__(self, x: np.ndarray, env: np.ndarray | None = None) -> np.ndarray:
         """g at one state (numeric), the obstacles ``env`` (default: as built)."""
@@ -177,7 +179,8 @@ class ConstraintSet:
 
     def margins(self, g: np.ndarray) -> np.ndarray:
         """Each row's relative distance to its nearer bound (:func:`relative_margins`)."""
-        return relative_margins(g, self.lower, self.upper)
+        with np.errstate(invalid="ignore"):
+            return np.minimum(g - self.lower, self.upper - g) / self.scale
 
     def nearest(self, g: np.ndarray, count: int = 3) -> list[tuple[str, float]]:
         """(name, relative margin) of the ``count`` rows nearest to (or furthest beyond) their bounds."""
