@@ -49,10 +49,12 @@ def test_qp_variants_give_a_row_per_qp_solver_of_sqp_and_rti_only():
     assert all(r["speed-up"].endswith("x") for r in rows)  # each against the one ipopt row
 
 
-def test_midpoint_variants_give_a_row_each_compared_with_their_own_ipopt():
+def test_switch_variants_give_a_row_each_compared_with_their_own_ipopt():
     from coopmpc.bench import run_benchmark
 
-    rows = run_benchmark(["paper-1"], ["ipopt", "rti"], duration=0.3, midpoints=[False, True])
+    switches = {"midpoints": [False, True], "check stop": [True]}
+    rows = run_benchmark(["paper-1"], ["ipopt", "rti"], duration=0.3, switches=switches)
+    assert all(r["check stop"] == "on" for r in rows)
     assert [(r["midpoints"], r["solver"]) for r in rows] == [
         ("off", "ipopt"),
         ("off", "rti"),
@@ -61,3 +63,10 @@ def test_midpoint_variants_give_a_row_each_compared_with_their_own_ipopt():
     ]
     assert all(r["fallbacks"] == 0 and r["violations"] == 0 for r in rows)
     assert rows[2]["speed-up"] == "1.0x" and rows[0]["speed-up"] == "1.0x"
+
+
+def test_an_unknown_switch_is_named():
+    from coopmpc.bench import run_benchmark
+
+    with pytest.raises(ValueError, match="no switch.*choose from"):
+        run_benchmark(["paper-1"], ["rti"], switches={"midpoint": [True]})

@@ -30,6 +30,7 @@ COLUMNS = (
     ("plant", "{}"),
     ("estimator", "{}"),
     ("midpoints", "{}"),
+    ("check stop", "{}"),
     ("solver", "{}"),
     ("qp", "{}"),
     ("median ms", "{:.1f}"),
@@ -51,6 +52,10 @@ COLUMNS = (
     ("ok", "{}"),
     ("speed-up", "{}"),
 )
+
+
+#: on/off controller fields the benchmark compares: column -> (field, its short label in run names)
+SWITCHES = {"midpoints": ("check_midpoints", "mid"), "check stop": ("check_stop", "stop")}
 
 
 def perturbation(name: str, scenario: Scenario) -> dict[str, object]:
@@ -108,7 +113,7 @@ def run_benchmark(
     softness: list[bool] | None = None,
     estimators: list[bool] | None = None,
     qps: list[str] | None = None,
-    midpoints: list[bool] | None = None,
+    switches: dict[str, list[bool]] | None = None,
 ) -> list[dict]:
     """Run every (scenario, collision formulation, situation, plant, solver); one row each.
 
@@ -120,26 +125,33 @@ def run_benchmark(
     keeps them hard; None keeps the scenario's. ``estimators``: True runs the load estimator
     (``controller.estimator`` with its defaults unless the scenario sets one), False none.
     ``qps``: the QP solvers of ``sqp`` and ``rti`` (their option ``qp``: ``daqp``, ``hpipm``,
-    ``auto``), one row each; None keeps ``auto``. ``midpoints``: True checks the speed bounds
-    in the middle of every RK4 substep as well (``controller.check_midpoints``), False not;
-    None keeps the scenario's.
+    ``auto``), one row each; None keeps ``auto``. ``switches``: for a column of
+    :data:`SWITCHES` (``midpoints``, ``check stop``), the values of its controller field to
+    compare, one row each; a column not given keeps the scenario's.
     """
     rows = []
+    switches = switches or {}
+    unknown = sorted(set(switches) - set(SWITCHES))
+    if unknown:
+        raise ValueError(f"no switch {unknown}: choose from {sorted(SWITCHES)}")
     for name in scenarios:
         loaded = load_scenario(name)
-        for collision, param, soft, plant, estimate, mid in itertools.product(
+        for collision, param, soft, plant, estimate, *turned in itertools.product(
             collisions or [None],
             parametric or [None],
             softness or [None],
             plants or ["nominal"],
             estimators or [None],
-            midpoints or [None],
+            *(switches.get(column) or [None] for column in SWITCHES),
         ):
             changes: dict[str, object] = {
                 "controller.collision": collision,
                 "controller.parametric": param,
                 "controller.soft_constraints": soft,
-                "controller.check_midpoints": mid,
+                **{
+                    f"controller.{field}": on
+                    for (field, _), on in zip(SWITCHES.values(), turned, strict=True)
+                },
             }
             changes.update(perturbation(plant, loaded))
             sc = loaded.with_changes({k: v for k, v in changes.items() if v is not None})
@@ -149,7 +161,10 @@ def run_benchmark(
             situation = "parameters" if sc.controller.parametric else "constants"
             constraints = "soft" if sc.controller.soft_constraints else "hard"
             estimator = "on" if sc.controller.estimator is not None else "off"
-            checked = "on" if sc.controller.check_midpoints else "off"
+            turned_on = {
+                column: "on" if getattr(sc.controller, field) else "off"
+                for column, (field, _) in SWITCHES.items()
+            }
             for solver in solvers:
                 for qp in (qps or [None]) if solver in QP_BACKENDS else [None]:
                     parts = (
@@ -159,7 +174,7 @@ def run_benchmark(
                         constraints,
                         plant,
                         f"est{estimator}",
-                        f"mid{checked}",
+                        *(f"{short}{turned_on[column]}" for column, (_, short) in SWITCHES.items()),
                         solver,
                     )
                     label = "-".join(parts + ((qp,) if qp else ()))
@@ -172,11 +187,11 @@ def run_benchmark(
                         "plant": plant,
                         "constraints": constraints,
                         "estimator": estimator,
-                        "midpoints": checked,
+                        **turned_on,
                         "qp": qp or "-",
                     }
                     rows.append({**row, **extra})
-    variant = ("scenario", "collision", "situation", "constraints", "plant", "estimator", "midpoints")
+    variant = ("scenario", "collision", "situation", "constraints", "plant", "estimator", *SWITCHES)
     for row in rows:
         ref = [r for r in rows if all(r[k] == row[k] for k in variant) and r["solver"] == "ipopt"]
         row["speed-up"] = f"{ref[0]['median ms'] / row['median ms']:.1f}x" if ref else "-"
@@ -263,9 +278,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             "speed bounds checked in the middle of every RK4 substep as well, off or on (default: the "
             "scenario's controller.check_midpoints)",
         ),
+        (
+            "--check-stop",
+            ["off", "on"],
+            "a plan's first input applied only if a bounded stop is left after it, off or on (default: "
+            "the scenario's controller.check_stop)",
+        ),
     )
     for flag, choices, text in variants:
-        dest = "parametric" if flag == "--situation" else flag[2:]
+        dest = "parametric" if flag == "--situation" else flag[2:].replace("-", "_")
         parser.add_argument(
             flag, dest=dest, nargs="+", choices=None if flag == "--plant" else choices, help=text
         )
@@ -296,7 +317,11 @@ def run_from_args(args: argparse.Namespace) -> int:
     parametric = None if args.parametric is None else [v == "parameters" for v in args.parametric]
     softness = None if args.constraints is None else [v == "soft" for v in args.constraints]
     estimators = None if args.estimator is None else [v == "on" for v in args.estimator]
-    midpoints = None if args.midpoints is None else [v == "on" for v in args.midpoints]
+    switches = {
+        column: [v == "on" for v in getattr(args, column.replace(" ", "_"))]
+        for column in SWITCHES
+        if getattr(args, column.replace(" ", "_")) is not None
+    }
     rows = run_benchmark(
         args.scenarios,
         args.solvers,
@@ -308,7 +333,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         softness,
         estimators,
         args.qp,
-        midpoints,
+        switches,
     )
     print(format_table(rows))
     if args.json:
