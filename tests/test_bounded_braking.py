@@ -140,3 +140,18 @@ def test_bounded_stops_keep_the_bounds_where_the_plain_law_crosses_them(paper1):
         assert has_stop(bounded, x), v
         plain_kept += has_stop(plain, x)
     assert tried >= 20 and plain_kept < tried
+
+
+def test_compiled_stops_are_the_virtual_machines(paper1):
+    """``check_stop`` compiles the brake's functions (its stop interval, the coupled terms and
+    the rows' rates) when the back-end compiles: the same stops as in CasADi's VM."""
+    ocp = paper1.ocp()
+    m = ocp.system.m
+    compiled = Brake(ocp, bounded=True, compile=True, wait_for_compiler=True)
+    vm = Brake(ocp, bounded=True)
+    x = paper1.x0.copy()
+    x[m : 2 * m] = [0.3, -0.25, 0.0, 0.25]
+    for rate in (1.0, 4.0):
+        a, b = compiled.predict(x, rate), vm.predict(x, rate)
+        np.testing.assert_allclose(a.states, b.states, rtol=0, atol=1e-12)
+        assert a.worst == pytest.approx(b.worst, abs=1e-12) and a.row == b.row

@@ -332,20 +332,22 @@ def test_functions_compiled_together_are_waited_for_or_run_in_the_vm(tmp_path: P
 
 def test_numpy_call_gives_the_functions_outputs(tmp_path: Path) -> None:
     """Through the buffers: vectors flat, matrices dense (structural zeros as zeros), new arrays
-    at every call, in the VM and compiled alike."""
-    x, y = ca.SX.sym("x", 3), ca.SX.sym("y", 2)
+    at every call, in the VM and compiled alike; a matrix input is read as the matrix it is
+    (CasADi stores it column by column)."""
+    x, y, W = ca.SX.sym("x", 3), ca.SX.sym("y", 2), ca.SX.sym("W", 2, 3)
     out = ca.vertcat(ca.sin(x) * y[0], y[1])
-    fn = ca.Function("np_call", [x, y], [out, ca.jacobian(out, x), ca.sumsqr(x)])
+    fn = ca.Function("np_call", [x, y, W], [out, ca.jacobian(out, x), ca.sumsqr(x), W @ x])
     rng = np.random.default_rng(1)
     for f in (fn, codegen.compile_function(fn, cache_dir=tmp_path)):
         call = codegen.NumpyCall(f)
         for _ in range(2):
-            a, b = rng.standard_normal(3), rng.standard_normal(2)
-            got = call(a, b)
-            want = [np.array(v) for v in f(a, b)]
+            a, b, c = rng.standard_normal(3), rng.standard_normal(2), rng.standard_normal((2, 3))
+            got = call(a, b, c)
+            want = [np.array(v) for v in f(a, b, c)]
+            np.testing.assert_allclose(got[3], c @ a, rtol=1e-14)
             np.testing.assert_allclose(got[0], want[0].ravel(), rtol=1e-14)
             np.testing.assert_allclose(got[1], want[1], rtol=1e-14)
             assert got[1].shape == (4, 3) and got[1][3].tolist() == [0.0, 0.0, 0.0]
             np.testing.assert_allclose(got[2], want[2].ravel(), rtol=1e-14)
-            again = call(a, b)
+            again = call(a, b, c)
             assert again[0] is not got[0]

@@ -39,10 +39,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import partial
 
+import casadi as ca
 import daqp
 import numpy as np
 
-from coopmpc.codegen import NumpyCall
+from coopmpc.codegen import NumpyCall, compile_functions
 from coopmpc.constraints import OBSTACLE_ENV, obstacle_env, row_rates
 from coopmpc.ocp import OptimalControlProblem, Situation
 from coopmpc.solvers import Solution, make_backend
@@ -101,28 +102,29 @@ def bounded_acceleration(
     kept, and where they conflict the acceleration that breaks them least is taken. ``a``
     itself when it keeps every row and its inputs the box; ``a`` too when the QP fails (then
     the caller's clipping to U acts)."""
-    scale = rows.scale
-    A_rows, need = [], []
+    A_parts, need_parts = [], []
     for sign, bound in ((1.0, rows.lower), (-1.0, rows.upper)):
-        room = sign * (rows.g - bound)  # inf for a side with no bound
         with np.errstate(invalid="ignore"):
+            room = sign * (rows.g - bound)  # inf for a side with no bound
             ok = np.isfinite(room) & (room > 0)
-        for k in np.flatnonzero(ok):
-            if rows.second[k]:
-                speed = sign * rows.dg[k]
-                if speed >= 0:
-                    continue
-                reserve = min(BOUND_RESERVE * scale[k], 0.5 * room[k])
-                row, b = sign * rows.Ddg[k], speed**2 / (room[k] - reserve) - sign * rows.ddg[k]
-            else:
-                row, b = sign * rows.Dg[k], -rate * room[k] - sign * rows.dg[k]
-            size = np.linalg.norm(row)
-            if size > 1e-9:
-                A_rows.append(row / size)
-                need.append(b / size)
+        speed = sign * rows.dg
+        ok &= ~rows.second | (speed < 0)  # a position moving away from its bound needs no row
+        k = np.flatnonzero(ok)
+        second, room, speed = rows.second[k, None], room[k], speed[k]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            reserve = np.minimum(BOUND_RESERVE * rows.scale[k], 0.5 * room)
+            stop = speed**2 / (room - reserve) - sign * rows.ddg[k]
+        barrier = -rate * room - sign * rows.dg[k]
+        A_k = np.where(second, sign * rows.Ddg[k], sign * rows.Dg[k])
+        need_k = np.where(second[:, 0], stop, barrier)
+        size = np.array([np.sqrt(r.dot(r)) for r in A_k])  # as np.linalg.norm, row by row
+        acts = size > 1e-9
+        A_parts.append(A_k[acts] / size[acts, None])
+        need_parts.append(need_k[acts] / size[acts])
+    A_rows, need = np.vstack(A_parts), np.concatenate(need_parts)
     B, b, u_lo, u_hi = inputs
     u = B @ a + b
-    kept = not A_rows or np.all(np.array(A_rows) @ a >= need)
+    kept = np.all(A_rows @ a >= need)
     if kept and np.all(u >= u_lo) and np.all(u <= u_hi):
         return a
     n, nr = len(a), len(A_rows)
@@ -132,7 +134,7 @@ def bounded_acceleration(
     A = np.vstack(
         [
             np.hstack([B, np.zeros((len(b), nr))]),  # the inputs in the box
-            np.hstack([np.reshape(A_rows, (nr, n)), np.eye(nr)]),  # the state rows, with slack
+            np.hstack([A_rows, np.eye(nr)]),  # the state rows, with slack
             np.hstack([np.zeros((nr, n)), np.eye(nr)]),  # slack >= 0
         ]
     )
@@ -140,6 +142,27 @@ def bounded_acceleration(
     hi = np.concatenate([u_hi - b, np.full(2 * nr, np.inf)])
     solution, _, flag, _ = daqp.solve(H, f, A, np.clip(hi, None, DAQP_INF), np.clip(lo, -DAQP_INF, None))
     return np.asarray(solution[:n], float) if flag > 0 else a
+
+
+def stop_interval(ocp: OptimalControlProblem) -> ca.Function:
+    """``(x, u, theta, envs) -> (x_next, g)``: one sample of a predicted stop on the model (the
+    OCP's RK4 step) and the state rows at its check points in time order, one column each (the
+    last at x_next), with the obstacles' env at each check point (``envs``, one column each)."""
+    F, rows = ocp.F, ocp.state_set.function
+    x, u, theta = (ca.MX.sym(F.name_in(k), F.size1_in(k)) for k in range(3))
+    x_next, x_sub = F(x, u, theta)
+    points = [x_sub[:, j] for j in range(x_sub.shape[1])] + [x_next]
+    envs = ca.MX.sym("envs", rows.size1_in(1), len(points))
+    g = ca.horzcat(*(rows(p, envs[:, j]) for j, p in enumerate(points)))
+    return ca.Function(
+        "stop_interval", [x, u, theta, envs], [x_next, g], ["x", "u", "theta", "envs"], ["x_next", "g"]
+    )
+
+
+def _nearest(margins: np.ndarray) -> tuple[float, int]:
+    """The smallest of the rows' relative margins (NaN-safe) and its row."""
+    k = int(np.nanargmin(margins)) if np.any(np.isfinite(margins)) else 0
+    return float(margins[k]), k
 
 
 def braking_situation(situation: Situation, system: System, x: np.ndarray) -> Situation:
@@ -217,11 +240,19 @@ class Brake:
         time_limit: float | None = None,
         rest_within: float = 5.0,
         bounded: bool = False,
+        compile: bool = False,
+        wait_for_compiler: bool = False,
     ) -> None:
         self.ocp, self.rates, self.horizon, self.time_limit = ocp, rates, horizon, time_limit
         self.rest_within, self.bounded = rest_within, bounded
         self._stop_ocp: BrakingOcp | None = None  # built at the first sample that needs it
-        self._row_rates: NumpyCall | None = None  # built at the first bounded braking input
+        functions = [stop_interval(ocp), ocp.system.coupled_param]
+        if bounded:
+            functions.append(row_rates(ocp.state_set, ocp.system))
+            if compile:  # a stop is predicted at every sample: in CasADi's VM until it is built
+                functions = compile_functions(functions, wait_for_compiler)
+        self._interval_call, self._coupled, *rest = (NumpyCall(f) for f in functions)
+        self._row_rates = rest[0] if rest else None
         self._shapes: tuple[np.ndarray, np.ndarray] | None = None  # obstacle shapes, their env
         self._kept_rate = max(rates)  # the rate whose stop :meth:`stop_after` found last
 
@@ -232,14 +263,14 @@ class Brake:
         ocp, system = self.ocp, self.ocp.system
         m = system.m
         v = x[m : 2 * m]
-        M, C, g, G, _ = (np.array(a) for a in system.coupled_param(x, ocp.situation.theta))
+        M, C, g, G, _ = self._coupled(x, ocp.situation.theta)
         G_pinv_T = G @ np.linalg.inv(G.T @ G)
         a = -rate * v
         if self.bounded:  # u = G_pinv_T (g + C v) + G_pinv_T M a
-            inputs = (G_pinv_T @ M, G_pinv_T @ (g.ravel() + C @ v), ocp.u_lower, ocp.u_upper)
+            inputs = (G_pinv_T @ M, G_pinv_T @ (g + C @ v), ocp.u_lower, ocp.u_upper)
             a = self._bounded(x, a, M, rate, t, inputs)
-        wrench = g.ravel() + C @ v + M @ a
-        u_hold, u = G_pinv_T @ g.ravel(), G_pinv_T @ wrench
+        wrench = g + C @ v + M @ a
+        u_hold, u = G_pinv_T @ g, G_pinv_T @ wrench
         return self.into_input_set(x, u_hold, u)
 
     def _bounded(
@@ -253,10 +284,7 @@ class Brake:
     ) -> np.ndarray:
         """The object's acceleration nearest to ``a`` that keeps the state bounds and the
         inputs in the box (:func:`bounded_acceleration`), the obstacles ``t`` seconds from now."""
-        ocp = self.ocp
-        cs = ocp.current_state_set
-        if self._row_rates is None:
-            self._row_rates = NumpyCall(row_rates(cs, ocp.system))
+        cs = self.ocp.current_state_set
         env, env_rate = self._env(t)
         g, dg, Dg, ddg, Ddg = self._row_rates(x, env, env_rate)
         second = np.array([kind != "velocity" for kind in cs.kinds])
@@ -294,9 +322,7 @@ class Brake:
         """The smallest relative margin of any state constraint at state x, ``t`` seconds from
         now (obstacles moving as predicted), and its row."""
         cs = self.ocp.current_state_set
-        margins = cs.margins(cs(x, self._env(t)[0]))
-        k = int(np.nanargmin(margins)) if np.any(np.isfinite(margins)) else 0
-        return float(margins[k]), k
+        return _nearest(cs.margins(cs(x, self._env(t)[0])))
 
     def _at_rest(self, x: np.ndarray) -> bool:
         """Whether the object's speed at state x is below :data:`REST_SPEED`."""
@@ -306,15 +332,17 @@ class Brake:
     def _interval(self, x: np.ndarray, u: np.ndarray, t: float) -> tuple[np.ndarray, float, int]:
         """One sample from x with u on the model: the next state, and the smallest relative
         margin of any state constraint at its check points and its end, with its row."""
-        ocp = self.ocp
+        ocp, cs = self.ocp, self.ocp.current_state_set
         h, checks = ocp.h, ocp.config.checks
-        x_next, x_sub = (np.array(a) for a in ocp.F(x, u, ocp.situation.theta))
+        envs = np.column_stack([self._env(t + (j + 1) / checks * h)[0] for j in range(checks)])
+        x_next, g = self._interval_call(x, u, ocp.situation.theta, envs)
+        g = g.reshape(len(cs.lower), checks)
         worst, row = np.inf, 0
-        for j, xs in enumerate([*x_sub.T, x_next.ravel()]):
-            margin, k = self._margin(xs, t + (j + 1) / checks * h)
+        for j in range(checks):
+            margin, k = _nearest(cs.margins(g[:, j]))
             if not margin >= worst:  # also catches NaN
                 worst, row = margin, k
-        return x_next.ravel(), worst, row
+        return x_next, worst, row
 
     def _steps(self, seconds: float | None = None) -> int:
         """The samples a predicted stop is followed for (``horizon``, or ``seconds``)."""

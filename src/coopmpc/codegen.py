@@ -454,7 +454,8 @@ class NumpyCall:
     DM, which costs more than the evaluation itself for a linearisation of a few thousand
     nonzeros (0.49 ms to densify paper-1's constraint Jacobian from a DM, 8 us from its
     buffer). Called with the function's inputs as arrays; returns its outputs as new arrays,
-    the column vectors flat and the matrices dense."""
+    the column vectors flat and the matrices dense (a matrix input is taken dense, of the
+    input's shape)."""
 
     def __init__(self, f: ca.Function | BackgroundCompile) -> None:
         self.f = f
@@ -485,7 +486,8 @@ class NumpyCall:
         fn = resolved(self.f)
         if fn is not self._fn:
             self._setup(fn)
-        held = [np.ascontiguousarray(a, dtype=float) for a in args]  # alive through the call
+        # alive through the call; a matrix input column by column, as CasADi stores it (dense)
+        held = [np.ravel(np.asarray(a, dtype=float), order="F") for a in args]
         for i, a in enumerate(held):
             self._buffer.set_arg(i, memoryview(a))
         self._eval()

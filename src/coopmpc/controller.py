@@ -166,7 +166,14 @@ class Controller:
         self.ocp = ocp
         self.backend = backend
         self.check_stop = check_stop
-        self.brake = Brake(ocp, time_limit=getattr(backend, "time_limit", None), bounded=check_stop)
+        options = getattr(backend, "options", {})
+        self.brake = Brake(
+            ocp,
+            time_limit=getattr(backend, "time_limit", None),
+            bounded=check_stop,
+            compile=bool(options.get("compile")),
+            wait_for_compiler=bool(options.get("wait_for_compiler")),
+        )
         self.margin = PredictionErrorMargin(ocp, *error_margin)
         self.estimator = estimator
         self.guide = guide
