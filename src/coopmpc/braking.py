@@ -102,26 +102,23 @@ def bounded_acceleration(
     kept, and where they conflict the acceleration that breaks them least is taken. ``a``
     itself when it keeps every row and its inputs the box; ``a`` too when the QP fails (then
     the caller's clipping to U acts)."""
-    A_parts, need_parts = [], []
-    for sign, bound in ((1.0, rows.lower), (-1.0, rows.upper)):
-        with np.errstate(invalid="ignore"):
-            room = sign * (rows.g - bound)  # inf for a side with no bound
-            ok = np.isfinite(room) & (room > 0)
-        speed = sign * rows.dg
-        ok &= ~rows.second | (speed < 0)  # a position moving away from its bound needs no row
-        k = np.flatnonzero(ok)
-        second, room, speed = rows.second[k, None], room[k], speed[k]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            reserve = np.minimum(BOUND_RESERVE * rows.scale[k], 0.5 * room)
-            stop = speed**2 / (room - reserve) - sign * rows.ddg[k]
-        barrier = -rate * room - sign * rows.dg[k]
-        A_k = np.where(second, sign * rows.Ddg[k], sign * rows.Dg[k])
-        need_k = np.where(second[:, 0], stop, barrier)
-        size = np.array([np.sqrt(r.dot(r)) for r in A_k])  # as np.linalg.norm, row by row
-        acts = size > 1e-9
-        A_parts.append(A_k[acts] / size[acts, None])
-        need_parts.append(need_k[acts] / size[acts])
-    A_rows, need = np.vstack(A_parts), np.concatenate(need_parts)
+    n_rows = len(rows.g)
+    sign = np.repeat([1.0, -1.0], n_rows)  # every row's lower side, then its upper side
+    second = np.concatenate([rows.second, rows.second])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        room = sign * (np.concatenate([rows.g, rows.g]) - np.concatenate([rows.lower, rows.upper]))
+        speed = sign * np.concatenate([rows.dg, rows.dg])
+        # a side with a bound and room left; a position moving away from its bound needs no row
+        k = np.flatnonzero(np.isfinite(room) & (room > 0) & (~second | (speed < 0)))
+        sign, second, room, speed, row = sign[k], second[k], room[k], speed[k], k % n_rows
+        reserve = np.minimum(BOUND_RESERVE * rows.scale[row], 0.5 * room)
+        stop = speed**2 / (room - reserve) - sign * rows.ddg[row]
+        barrier = -rate * room - sign * rows.dg[row]
+    A_k = sign[:, None] * np.where(second[:, None], rows.Ddg[row], rows.Dg[row])
+    need_k = np.where(second, stop, barrier)
+    size = np.array([np.sqrt(r.dot(r)) for r in A_k])  # as np.linalg.norm, row by row
+    acts = size > 1e-9
+    A_rows, need = A_k[acts] / size[acts, None], need_k[acts] / size[acts]
     B, b, u_lo, u_hi = inputs
     u = B @ a + b
     kept = np.all(A_rows @ a >= need)
