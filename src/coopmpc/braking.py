@@ -30,7 +30,11 @@ that runs out of time leaves the controller there. :meth:`Brake.stop_after` chec
 a plan's first input is applied, that from the state it leads to some rate's stop comes to
 rest inside every bound (the controller's ``check_stop``); a plan that fails the check is
 not applied, and the team brakes from where it is, which the check at the sample before
-found it could.
+found it could. Its stops are bounded (``Brake(bounded=True)``): at every step the object's
+acceleration is the one nearest to ``-k v`` whose inputs lie in U and under which every state
+row keeps its bound (:func:`bounded_acceleration`, one small QP), so that a plan sliding along
+a bound, or a stop whose plain braking saturates the inputs, still has a stop. Without the
+check the law is the plain one above.
 """
 
 from __future__ import annotations
