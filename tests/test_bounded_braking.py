@@ -12,6 +12,7 @@ from scipy.optimize import linprog, minimize
 
 from coopmpc.braking import Brake, RowRates, bounded_acceleration
 from coopmpc.constraints import OBSTACLE_ENV, obstacle_env, row_rates
+from coopmpc.ocp import rk4_step
 
 
 @pytest.fixture(scope="module")
@@ -20,16 +21,9 @@ def paper1():
 
 
 def flow(system, x, u, t, substeps=20):
-    """x after t seconds of f with u held (RK4, fine steps; t < 0 runs backwards)."""
-    dt = t / substeps
-    f = lambda x: np.array(system.f(x, u)).ravel()  # noqa: E731
-    for _ in range(substeps):
-        k1 = f(x)
-        k2 = f(x + dt / 2 * k1)
-        k3 = f(x + dt / 2 * k2)
-        k4 = f(x + dt * k3)
-        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return x
+    """x after t seconds of f with u held (the project's RK4 step, fine substeps; t < 0 runs
+    backwards)."""
+    return np.array(rk4_step(system.f, t, substeps)(x, u)[0]).ravel()
 
 
 @pytest.mark.parametrize("name", ["paper-1", "paper-2"])

@@ -317,10 +317,9 @@ def run_from_args(args: argparse.Namespace) -> int:
     parametric = None if args.parametric is None else [v == "parameters" for v in args.parametric]
     softness = None if args.constraints is None else [v == "soft" for v in args.constraints]
     estimators = None if args.estimator is None else [v == "on" for v in args.estimator]
+    chosen = {column: getattr(args, column.replace(" ", "_")) for column in SWITCHES}
     switches = {
-        column: [v == "on" for v in getattr(args, column.replace(" ", "_"))]
-        for column in SWITCHES
-        if getattr(args, column.replace(" ", "_")) is not None
+        column: [v == "on" for v in values] for column, values in chosen.items() if values is not None
     }
     rows = run_benchmark(
         args.scenarios,

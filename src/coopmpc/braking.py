@@ -254,6 +254,8 @@ class Brake:
                 functions = compile_functions(functions, wait_for_compiler)
         self._interval_call, self._coupled, *rest = (NumpyCall(f) for f in functions)
         self._row_rates = rest[0] if rest else None
+        #: the rows of the second order (all but the joint speeds), for the bounded law
+        self._second = np.array([kind != "velocity" for kind in ocp.state_set.kinds])
         self._shapes: tuple[np.ndarray, np.ndarray] | None = None  # obstacle shapes, their env
         self._kept_rate = max(rates)  # the rate whose stop :meth:`stop_after` found last
 
@@ -288,8 +290,7 @@ class Brake:
         cs = self.ocp.current_state_set
         env, env_rate = self._env(t)
         g, dg, Dg, ddg, Ddg = self._row_rates(x, env, env_rate)
-        second = np.array([kind != "velocity" for kind in cs.kinds])
-        rows = RowRates(g, cs.lower, cs.upper, dg, Dg, ddg, Ddg, second, cs.scale)
+        rows = RowRates(g, cs.lower, cs.upper, dg, Dg, ddg, Ddg, self._second, cs.scale)
         return bounded_acceleration(a, M, rows, rate, inputs)
 
     def into_input_set(self, x: np.ndarray, u_hold: np.ndarray, u: np.ndarray) -> np.ndarray:

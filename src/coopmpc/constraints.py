@@ -135,10 +135,14 @@ def margin_cap(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
     return MAX_STATE_MARGIN * half_width
 
 
-def relative_margins(g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
-    """Each row's distance to its nearer bound over :func:`bound_scale`: negative where violated."""
+def relative_margins(
+    g: np.ndarray, lower: np.ndarray, upper: np.ndarray, scale: np.ndarray | None = None
+) -> np.ndarray:
+    """Each row's distance to its nearer bound over :func:`bound_scale` (``scale``, if the caller
+    has it already): negative where violated."""
+    scale = bound_scale(lower, upper) if scale is None else scale
     with np.errstate(invalid="ignore"):
-        return np.minimum(g - lower, upper - g) / bound_scale(lower, upper)
+        return np.minimum(g - lower, upper - g) / scale
 
 
 @dataclass(frozen=True)
@@ -179,8 +183,7 @@ class ConstraintSet:
 
     def margins(self, g: np.ndarray) -> np.ndarray:
         """Each row's relative distance to its nearer bound (:func:`relative_margins`)."""
-        with np.errstate(invalid="ignore"):
-            return np.minimum(g - self.lower, self.upper - g) / self.scale
+        return relative_margins(g, self.lower, self.upper, self.scale)
 
     def nearest(self, g: np.ndarray, count: int = 3) -> list[tuple[str, float]]:
         """(name, relative margin) of the ``count`` rows nearest to (or furthest beyond) their bounds."""
