@@ -281,7 +281,8 @@ def test_nan_warnings_are_counted_not_printed(capsys):
 def test_prediction_error_margin_is_nil_for_a_perfect_model_and_learns_a_heavier_object(paper1):
     """With the plant equal to the model the one-step prediction error is the RK4 prediction's
     integration error; with the object 30 % heavier in the plant, the speed rows' margin is
-    many times that: what the prediction misses."""
+    many times that: what the prediction misses. Compiled (as with a compiling back-end), the
+    margin is the one of CasADi's VM."""
     from coopmpc.constraints import bound_scale
     from coopmpc.controller import PredictionErrorMargin
     from coopmpc.simulation import Plant
@@ -294,13 +295,16 @@ def test_prediction_error_margin_is_nil_for_a_perfect_model_and_learns_a_heavier
             theta[0] *= 1.3
         plant = Plant(paper1.system, theta=theta)
         margin = PredictionErrorMargin(ocp)
+        compiled = PredictionErrorMargin(ocp, compile=True, wait_for_compiler=True)
         x = paper1.x0.copy()
         prior = margin.observe(x)  # nothing to compare with yet: 5 % of every bound
         np.testing.assert_allclose(prior, 0.05 * bound_scale(ocp.state_set.lower, ocp.state_set.upper))
         for k in range(3):
             margin.applied(x, u)
+            compiled.applied(x, u)
             x = plant.step(x, u, 0.1 * k, 0.1)[1][-1]
             margins[name] = margin.observe(x)
+            np.testing.assert_allclose(compiled.observe(x), margins[name], rtol=1e-9, atol=1e-12)
     speed = [i for i, kind in enumerate(ocp.state_set.kinds) if kind == "velocity"]
     assert margins["model"].max() < 2e-3  # RK4, 2 substeps of 0.05 s, accelerating at u_max / 3
     assert margins["heavier"][speed].max() > 10 * margins["model"][speed].max()

@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from coopmpc.braking import Brake
+from coopmpc.braking import Brake, stop_interval
+from coopmpc.codegen import NumpyCall, compile_functions
 from coopmpc.constraints import COLLISION_KINDS, bound_scale, obstacle_env
 from coopmpc.estimation import LoadEstimator
 from coopmpc.guide import Guide
@@ -78,17 +79,33 @@ class PredictionErrorMargin:
     on paper-1, accelerating hard), and little changes. An empirical bound from data, not
     a guarantee: a mismatch that grows faster than the margin learns can still cross a
     bound (the slacks then keep the OCP solvable).
+
+    ``compile``: its two functions of every sample (the state rows, and the model's sample
+    with the rows at its end) compiled, as a compiling back-end's (CasADi's VM until built).
     """
 
     def __init__(
-        self, ocp: OptimalControlProblem, factor: float = 2.0, window: int = 50, initial: float = 0.05
+        self,
+        ocp: OptimalControlProblem,
+        factor: float = 2.0,
+        window: int = 50,
+        initial: float = 0.05,
+        compile: bool = False,
+        wait_for_compiler: bool = False,
     ) -> None:
         self.ocp, self.factor, self.initial = ocp, factor, initial
         self.window = window
         self.errors: np.ndarray | None = None  # the last ``window`` errors, a ring (window, rows)
         self.count = 0  # errors observed so far
         self.last: tuple[np.ndarray, np.ndarray] | None = None
+        self._predicted: tuple | None = None  # _prediction's, made after each input
         self.clearance = np.array([k in COLLISION_KINDS for k in ocp.state_set.kinds], bool)
+        # g(x, env), and the sample F(x, u, theta) with g at its end (the brake's stop_interval,
+        # so one library): evaluated at every sample, compiled with the back-end's code
+        functions = [ocp.state_set.function, stop_interval(ocp)]
+        if compile and factor:
+            functions = compile_functions(functions, wait_for_compiler)
+        self._rows, self._interval = (NumpyCall(f) for f in functions)
 
     def observe(self, x: np.ndarray) -> np.ndarray | None:
         """The margin for this sample, having measured x (None: no change)."""
@@ -104,7 +121,7 @@ class PredictionErrorMargin:
             a is not b for a, b in zip(held, (s.theta, cs, s.obstacle_center, s.obstacle_shape), strict=True)
         ):
             _, env, g_pred = self._prediction()  # the load, the bounds or the obstacles changed since
-        g = cs(x, env)
+        g = self._rows(x, env)[0]
         e = np.abs(g - g_pred)
         e[self.clearance] /= 1.0 + np.maximum(g[self.clearance], 0.0)
         if not np.all(np.isfinite(e)):
@@ -129,9 +146,15 @@ class PredictionErrorMargin:
         ocp = self.ocp
         x_prev, u_prev = self.last
         s, cs = ocp.situation, ocp.current_state_set
-        x_pred = np.array(ocp.F(x_prev, u_prev, s.theta)[0]).ravel()
-        env = obstacle_env(s.obstacle_center, s.obstacle_shape)
-        return (s.theta, cs, s.obstacle_center, s.obstacle_shape), env, cs(x_pred, env)
+        held = (s.theta, cs, s.obstacle_center, s.obstacle_shape)
+        last = self._predicted
+        if last is not None and all(a is b for a, b in zip(last[0][2:], held[2:], strict=True)):
+            env = last[1]  # the obstacles as at the last sample
+        else:
+            env = obstacle_env(s.obstacle_center, s.obstacle_shape)
+        checks = ocp.config.checks  # stop_interval's check points, an env column each
+        g = self._interval(x_prev, u_prev, s.theta, np.tile(env[:, None], (1, checks)))[1]
+        return held, env, g.reshape(len(cs.lower), checks)[:, -1]
 
 
 class Controller:
@@ -174,7 +197,12 @@ class Controller:
             compile=bool(options.get("compile")),
             wait_for_compiler=bool(options.get("wait_for_compiler")),
         )
-        self.margin = PredictionErrorMargin(ocp, *error_margin)
+        self.margin = PredictionErrorMargin(
+            ocp,
+            *error_margin,
+            compile=bool(options.get("compile")),
+            wait_for_compiler=bool(options.get("wait_for_compiler")),
+        )
         self.estimator = estimator
         self.guide = guide
         self.plan: np.ndarray | None = None  # last applied plan's w
