@@ -162,7 +162,9 @@ def stop_interval(ocp: OptimalControlProblem) -> ca.Function:
 
 def _nearest(margins: np.ndarray) -> tuple[float, int]:
     """The smallest of the rows' relative margins (NaN-safe) and its row."""
-    k = int(np.nanargmin(margins)) if np.any(np.isfinite(margins)) else 0
+    if not np.any(np.isfinite(margins)):
+        return float(margins[0]), 0
+    k = int(np.argmin(np.where(np.isnan(margins), np.inf, margins)))  # the first finite minimum
     return float(margins[k]), k
 
 
@@ -256,7 +258,7 @@ class Brake:
         self._row_rates = rest[0] if rest else None
         #: the rows of the second order (all but the joint speeds), for the bounded law
         self._second = np.array([kind != "velocity" for kind in ocp.state_set.kinds])
-        self._shapes: tuple[np.ndarray, np.ndarray] | None = None  # obstacle shapes, their env
+        self._obstacles: tuple | None = None  # what _env formed, for the obstacles it was formed for
         self._kept_rate = max(rates)  # the rate whose stop :meth:`stop_after` found last
 
     def law(self, x: np.ndarray, rate: float, t: float = 0.0) -> np.ndarray:
@@ -307,17 +309,22 @@ class Brake:
 
     def _env(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """The obstacles' env ``t`` seconds from now (moving as predicted) and its rate (their
-        velocities in the centres' entries); the shapes' inverses are formed once per shape."""
+        velocities in the centres' entries), formed once per situation of the obstacles (the
+        shapes' inverses with it); the same arrays for every t while none moves."""
         s = self.ocp.situation
-        shapes, centers = np.asarray(s.obstacle_shape, float), np.reshape(s.obstacle_center, (-1, 3))
-        if self._shapes is None or not np.array_equal(self._shapes[0], shapes):
-            env = obstacle_env(centers, shapes)
-            self._shapes = (shapes.copy(), env)
-        env, velocity = self._shapes[1].copy(), np.reshape(s.obstacle_velocity, (-1, 3))
-        env_rate = np.zeros_like(env)
-        for z in range(len(centers)):
-            env[OBSTACLE_ENV * z : OBSTACLE_ENV * z + 3] = centers[z] + t * velocity[z]
-            env_rate[OBSTACLE_ENV * z : OBSTACLE_ENV * z + 3] = velocity[z]
+        key = (s.obstacle_center, s.obstacle_velocity, s.obstacle_shape)
+        if self._obstacles is None or any(a is not b for a, b in zip(self._obstacles[0], key, strict=True)):
+            centers = np.reshape(s.obstacle_center, (-1, 3))
+            velocity = np.reshape(s.obstacle_velocity, (-1, 3))
+            env = obstacle_env(centers, np.asarray(s.obstacle_shape, float))
+            env_rate = np.zeros_like(env)
+            entries = (OBSTACLE_ENV * np.arange(len(centers))[:, None] + np.arange(3)).ravel()
+            env_rate[entries] = velocity.ravel()
+            self._obstacles = (key, env, env_rate, entries, centers.ravel(), bool(np.any(velocity)))
+        _, env, env_rate, entries, centers, moving = self._obstacles
+        if moving:
+            env = env.copy()
+            env[entries] = centers + t * env_rate[entries]
         return env, env_rate
 
     def _margin(self, x: np.ndarray, t: float) -> tuple[float, int]:
