@@ -48,7 +48,7 @@ import daqp
 import numpy as np
 
 from coopmpc.codegen import NumpyCall, compile_functions
-from coopmpc.constraints import OBSTACLE_ENV, obstacle_env, row_rates
+from coopmpc.constraints import OBSTACLE_ENV, obstacle_env, relative_margins, row_rates
 from coopmpc.ocp import OptimalControlProblem, Situation
 from coopmpc.solvers import Solution, make_backend
 from coopmpc.solvers.condensing import DAQP_INF
@@ -106,39 +106,40 @@ def bounded_acceleration(
     kept, and where they conflict the acceleration that breaks them least is taken. ``a``
     itself when it keeps every row and its inputs the box; ``a`` too when the QP fails (then
     the caller's clipping to U acts)."""
-    n_rows = len(rows.g)
-    sign = np.repeat([1.0, -1.0], n_rows)  # every row's lower side, then its upper side
-    second = np.concatenate([rows.second, rows.second])
+    g, dg, second = rows.g, rows.dg, rows.second
     with np.errstate(invalid="ignore", divide="ignore"):
-        room = sign * (np.concatenate([rows.g, rows.g]) - np.concatenate([rows.lower, rows.upper]))
-        speed = sign * np.concatenate([rows.dg, rows.dg])
-        # a side with a bound and room left; a position moving away from its bound needs no row
-        k = np.flatnonzero(np.isfinite(room) & (room > 0) & (~second | (speed < 0)))
-        sign, second, room, speed, row = sign[k], second[k], room[k], speed[k], k % n_rows
+        # every row's lower side, then its upper side, each with a bound and room left; a
+        # position moving away from its bound needs no row
+        room_lo, room_hi = g - rows.lower, rows.upper - g
+        k_lo = np.flatnonzero(np.isfinite(room_lo) & (room_lo > 0) & (~second | (dg < 0)))
+        k_hi = np.flatnonzero(np.isfinite(room_hi) & (room_hi > 0) & (~second | (dg > 0)))
+        row = np.concatenate([k_lo, k_hi])
+        sign = np.concatenate([np.ones(len(k_lo)), -np.ones(len(k_hi))])
+        room = np.concatenate([room_lo[k_lo], room_hi[k_hi]])
+        second = second[row]
+        speed = sign * dg[row]
         reserve = np.minimum(BOUND_RESERVE * rows.scale[row], 0.5 * room)
         stop = speed**2 / (room - reserve) - sign * rows.ddg[row]
-        barrier = -rate * room - sign * rows.dg[row]
+        barrier = -rate * room - sign * dg[row]
     A_k = sign[:, None] * np.where(second[:, None], rows.Ddg[row], rows.Dg[row])
     need_k = np.where(second, stop, barrier)
-    size = np.array([np.sqrt(r.dot(r)) for r in A_k])  # as np.linalg.norm, row by row
+    size = np.sqrt(np.einsum("ij,ij->i", A_k, A_k))  # each row's norm
     acts = size > 1e-9
     A_rows, need = A_k[acts] / size[acts, None], need_k[acts] / size[acts]
     B, b, u_lo, u_hi = inputs
     u = B @ a + b
-    kept = np.all(A_rows @ a >= need)
-    if kept and np.all(u >= u_lo) and np.all(u <= u_hi):
+    if np.all(A_rows @ a >= need) and np.all(u >= u_lo) and np.all(u <= u_hi):
         return a
-    n, nr = len(a), len(A_rows)
+    n, nr, nu = len(a), len(A_rows), len(b)
     inertia = np.trace(M) / n
-    H = np.block([[M, np.zeros((n, nr))], [np.zeros((nr, n)), 1e-6 * inertia * np.eye(nr)]])
+    H = np.zeros((n + nr, n + nr))
+    H[:n, :n] = M
+    H[range(n, n + nr), range(n, n + nr)] = 1e-6 * inertia
     f = np.concatenate([-M @ a, np.full(nr, 1e6 * inertia)])  # l1: exact while it can be kept
-    A = np.vstack(
-        [
-            np.hstack([B, np.zeros((len(b), nr))]),  # the inputs in the box
-            np.hstack([A_rows, np.eye(nr)]),  # the state rows, with slack
-            np.hstack([np.zeros((nr, n)), np.eye(nr)]),  # slack >= 0
-        ]
-    )
+    A = np.zeros((nu + 2 * nr, n + nr))
+    A[:nu, :n] = B  # the inputs in the box
+    A[nu : nu + nr, :n] = A_rows  # the state rows, with slack
+    A[range(nu, nu + 2 * nr), list(range(n, n + nr)) * 2] = 1.0  # ... and slack >= 0
     lo = np.concatenate([u_lo - b, need, np.zeros(nr)])
     hi = np.concatenate([u_hi - b, np.full(2 * nr, np.inf)])
     solution, _, flag, _ = daqp.solve(H, f, A, np.clip(hi, None, DAQP_INF), np.clip(lo, -DAQP_INF, None))
@@ -345,10 +346,11 @@ class Brake:
         h, checks = ocp.h, ocp.config.checks
         envs = np.column_stack([self._env(t + (j + 1) / checks * h)[0] for j in range(checks)])
         x_next, g = self._interval_call(x, u, ocp.situation.theta, envs)
-        g = g.reshape(len(cs.lower), checks)
+        column = (cs.lower[:, None], cs.upper[:, None], cs.scale[:, None])  # every check point at once
+        margins = relative_margins(g.reshape(len(cs.lower), checks), *column)
         worst, row = np.inf, 0
         for j in range(checks):
-            margin, k = _nearest(cs.margins(g[:, j]))
+            margin, k = _nearest(margins[:, j])
             if not margin >= worst:  # also catches NaN
                 worst, row = margin, k
         return x_next, worst, row
