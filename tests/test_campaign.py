@@ -154,7 +154,8 @@ def test_a_local_campaign_compiles_once_records_every_case_and_resumes(tmp_path,
     record = json.loads((out / "campaign.json").read_text())
     compiled = record["sessions"][0]["warm_up"][0]["compiled"]
     assert len(compiled) == len(set(compiled))  # each function once, before the cases:
-    assert {"coopmpc_lin", "coopmpc_res", "nlp_jac_g"} <= set(compiled)  # rti's and its rescue's
+    assert {"coopmpc_lin", "coopmpc_res", "nlp_jac_g", "nlp_g"} <= set(compiled)  # rti's and its rescue's
+    assert "stop_interval" in compiled  # and the controller's own: the error margin's prediction
     # the cases load rti's two functions (its rescue only when a sample needs it), compiling nothing
     assert list(table["compiles"][:2]) == [0, 0] and all(table["cache_hits"][:2] >= 2)
     assert summary["compiles_during_cases"] == 0

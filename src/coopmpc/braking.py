@@ -255,6 +255,7 @@ class Brake:
             functions.append(row_rates(ocp.state_set, ocp.system))
             if compile:  # a stop is predicted at every sample: in CasADi's VM until it is built
                 functions = compile_functions(functions, wait_for_compiler)
+        self.compiled = tuple(functions) if bounded and compile else ()  # what it compiles
         self._interval_call, self._coupled, *rest = (NumpyCall(f) for f in functions)
         self._row_rates = rest[0] if rest else None
         #: the rows of the second order (all but the joint speeds), for the bounded law

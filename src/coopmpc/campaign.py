@@ -423,7 +423,8 @@ def warm_up(items: list[tuple[Case, dict[str, Any]]], spec: SweepSpec) -> list[d
     """Build the solver of each distinct team structure among the cases once, here, so that
     its code is compiled into the cache before any worker needs it; what each compiled."""
     from coopmpc import build
-    from coopmpc.solvers import make_backend, prebuild
+    from coopmpc.simulation import make_controller
+    from coopmpc.solvers import prebuild
 
     groups: dict[str, list[tuple[Case, dict]]] = {}
     for case, data in items:
@@ -443,9 +444,10 @@ def warm_up(items: list[tuple[Case, dict[str, Any]]], spec: SweepSpec) -> list[d
                 len(group),
             )
             solver = spec.solver or problem.solver
-            with _counting() as counter:
-                options = problem.options_for(solver, spec.solver_options)
-                prebuild(make_backend(solver, problem.ocp(), options, problem.time_limit))
+            with _counting() as counter:  # what a case builds: the back-end and the controller's own
+                controller = make_controller(problem, solver, spec.solver_options)
+                prebuild(controller.backend)
+                controller.wait_for_compiler()
             done.append(
                 {"case": case.id, "cases": len(group), "compiled": counter.compiled, "hits": counter.hits}
             )

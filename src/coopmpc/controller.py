@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from coopmpc.braking import Brake, stop_interval
-from coopmpc.codegen import NumpyCall, compile_functions
+from coopmpc.codegen import NumpyCall, compile_functions, wait_for_compiler
 from coopmpc.constraints import COLLISION_KINDS, bound_scale, obstacle_env
 from coopmpc.estimation import LoadEstimator
 from coopmpc.guide import Guide
@@ -105,6 +105,7 @@ class PredictionErrorMargin:
         functions = [ocp.state_set.function, stop_interval(ocp)]
         if compile and factor:
             functions = compile_functions(functions, wait_for_compiler)
+        self.compiled = tuple(functions) if compile and factor else ()  # what it compiles
         self._rows, self._interval = (NumpyCall(f) for f in functions)
 
     def observe(self, x: np.ndarray) -> np.ndarray | None:
@@ -211,6 +212,12 @@ class Controller:
         #: the next sample's warm start and multipliers and the plan's age then, once prepared
         self._prepared: tuple[np.ndarray, np.ndarray | None, int] | None = None
         self._prep_time = float("nan")
+
+    def wait_for_compiler(self) -> None:
+        """Wait for what the controller's own parts (the error margin, the brake, the load
+        estimator) compile in the background; the back-end's are :func:`~coopmpc.solvers.prebuild`'s."""
+        parts = (self.margin, self.brake, self.estimator)
+        wait_for_compiler(f for part in parts if part is not None for f in part.compiled)
 
     def set_goal(self, pose: np.ndarray, q_des: np.ndarray | None = None) -> None:
         """A new goal pose of the object (q_des by inverse kinematics unless given)."""

@@ -140,6 +140,7 @@ class LoadEstimator:
         )
         if compile:  # the filter in CasADi's virtual machine until it is built, unless waited for
             predict = compile_functions([predict], wait_for_compiler)[0]
+        self.compiled = (predict,) if compile else ()  # what it compiles
         self._predict = NumpyCall(predict)
         self.x: np.ndarray | None = None  # the filtered state
         self.min_mass = 1e-3 * float(system.theta_nominal[0])  # the estimate never goes below

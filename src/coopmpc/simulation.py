@@ -402,6 +402,25 @@ def _solver_options_json(options: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def make_controller(
+    problem: Problem, solver: str, solver_options: dict[str, Any] | None = None
+) -> Controller:
+    """The controller of a closed loop of ``problem`` with the back-end ``solver`` (its options
+    the scenario's, updated by ``solver_options``): the OCP, the back-end, the load estimator if
+    the scenario has one, the error margin and the brake, their functions compiled as the
+    back-end's are (no guide: that needs the plan of the way)."""
+    ocp = problem.ocp()
+    options = problem.options_for(solver, solver_options)
+    backend = make_backend(solver, ocp, options, problem.time_limit)
+    estimator = None
+    if problem.estimator is not None:  # its filter compiled as the back-end's functions are
+        compiled = BackendOptions.model_validate(
+            {k: options[k] for k in ("compile", "wait_for_compiler") if k in options}
+        )
+        estimator = LoadEstimator(ocp, problem.estimator, compiled.compile, compiled.wait_for_compiler)
+    return Controller(ocp, backend, problem.error_margin, estimator, None, problem.check_stop)
+
+
 def run_closed_loop(
     problem: Problem,
     solver: str | None = None,
@@ -443,17 +462,10 @@ def _run(
         context = GuideContext.of(problem, problem.guide)
         log.info("planning the guide's way to the goal (%s)", problem.guide.planner)
         reference = planned(context, problem.x0)
-    ocp = problem.ocp()
-    options = problem.options_for(solver, solver_options)
-    backend = make_backend(solver, ocp, options, problem.time_limit)
-    estimator = None
-    if problem.estimator is not None:  # its filter compiled as the back-end's functions are
-        compiled = BackendOptions.model_validate(
-            {k: options[k] for k in ("compile", "wait_for_compiler") if k in options}
-        )
-        estimator = LoadEstimator(ocp, problem.estimator, compiled.compile, compiled.wait_for_compiler)
+    controller = make_controller(problem, solver, solver_options)
+    ocp, backend, estimator = controller.ocp, controller.backend, controller.estimator
     guide = None if reference is None else Guide(context, ocp, reference, paced=True)
-    controller = Controller(ocp, backend, problem.error_margin, estimator, guide, problem.check_stop)
+    controller.guide = guide
     interrupts.check()  # a signal CasADi swallowed while building (an nlpsol's set-up) stops here
     truth = problem.plant
     plant = make_plant(truth, system, problem.situation.theta)

@@ -2,11 +2,11 @@
 
 The NLP is the stage-wise MX transcription of the OCP (the RK4 step and the
 constraints stay function calls). With ``compile: true`` (the default) the oracle
-functions the solver evaluates at every iteration (constraint Jacobian, cost
-gradient and, for exact-Hessian solvers, the Hessian of the Lagrangian) are
-generated to C once, compiled (``coopmpc.codegen``, cached on disk by a hash of the
-problem) and put in ``nlpsol``'s function cache in place of its own; without a
-compiler CasADi's virtual machine evaluates them, with a warning.
+functions the solver evaluates at every iteration (the cost and the constraints at every
+trial point, the constraint Jacobian, the cost gradient and, for exact-Hessian solvers,
+the Hessian of the Lagrangian) are generated to C once, compiled (``coopmpc.codegen``,
+cached on disk by a hash of the problem) and put in ``nlpsol``'s function cache in place
+of its own; without a compiler CasADi's virtual machine evaluates them, with a warning.
 """
 
 from __future__ import annotations
@@ -117,7 +117,9 @@ class NlpsolBackend:
     plugin = ""
     defaults: dict[str, Any] = {}
     Options: ClassVar[type[NlpsolOptions]] = NlpsolOptions
-    oracles: tuple[str, ...] = ("nlp_jac_g", "nlp_grad_f")
+    #: the functions compiled: IPOPT evaluates the constraints at every trial point of its line
+    #: search, in CasADi's VM 0.4-0.5 of a paper-1 solve's time when only the derivatives were
+    oracles: tuple[str, ...] = ("nlp_f", "nlp_g", "nlp_jac_g", "nlp_grad_f")
 
     def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
         self.ocp, self.time_limit = ocp, time_limit
@@ -287,7 +289,7 @@ class FatropBackend(NlpsolBackend):
     plugin = "fatrop"
     defaults = FATROP_DEFAULTS
     Options = FatropOptions
-    oracles = ("nlp_jac_g", "nlp_grad_f", "nlp_hess_l")
+    oracles = (*NlpsolBackend.oracles, "nlp_hess_l")
 
     def plugin_options(self, ocp: OptimalControlProblem) -> dict[str, Any]:
         """The gap rows are equalities; fatrop detects the stage structure from them."""
