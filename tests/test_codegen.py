@@ -298,6 +298,8 @@ def test_a_function_compiled_later_runs_in_the_vm_until_its_library_is_ready(tmp
     expected = [np.asarray(v) for v in fn(X0, P0)]
     later = compile_function_later(fn, cache_dir=tmp_path)
     assert isinstance(later, BackgroundCompile)
+    # the same function asked for again while it compiles: the one compiler, shared
+    assert compile_function_later(make_function(), cache_dir=tmp_path) is later
     for got, want in zip(later(X0, P0), expected, strict=True):
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-12, atol=1e-12)
     result = later.wait()

@@ -404,6 +404,9 @@ class BackgroundCompile:
 
     def _run(self) -> None:
         self._built = _build(self._job)
+        with _RUNNING_LOCK:  # built: the next caller finds the library in the cache
+            if _RUNNING.get(str(self._job.library)) is self:
+                del _RUNNING[str(self._job.library)]
 
     @property
     def done(self) -> bool:
@@ -503,6 +506,12 @@ class NumpyCall:
         return outs
 
 
+#: the background compiles of this process by library, so that the same function asked for
+#: twice (the error margin's and the brake's stop interval) is compiled once
+_RUNNING: dict[str, BackgroundCompile] = {}
+_RUNNING_LOCK = threading.Lock()
+
+
 def compile_function_later(
     fn: ca.Function,
     cache_dir: Path | str | None = None,
@@ -516,7 +525,11 @@ def compile_function_later(
     job = _locate(fn, cache_dir, flags, with_derivatives)
     if isinstance(job, CompileResult):
         return job.function
-    return BackgroundCompile(job)
+    with _RUNNING_LOCK:  # one compiler per library: a second caller shares the first's
+        running = _RUNNING.get(str(job.library))
+        if running is None:
+            running = _RUNNING[str(job.library)] = BackgroundCompile(job)
+    return running
 
 
 def compile_functions(
