@@ -161,12 +161,12 @@ def stop_interval(ocp: OptimalControlProblem) -> ca.Function:
     )
 
 
-def _nearest(margins: np.ndarray) -> tuple[float, int]:
-    """The smallest of the rows' relative margins (NaN-safe) and its row."""
-    if not np.any(np.isfinite(margins)):
-        return float(margins[0]), 0
-    k = int(np.argmin(np.where(np.isnan(margins), np.inf, margins)))  # the first finite minimum
-    return float(margins[k]), k
+def _nearest(margins: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The smallest of the rows' relative margins (NaN-safe) and its row, per column of
+    ``margins`` (rows x columns): the first finite minimum, or row 0 where none is finite."""
+    k = np.argmin(np.where(np.isnan(margins), np.inf, margins), axis=0)
+    k = np.where(np.isfinite(margins).any(axis=0), k, 0)
+    return margins[k, np.arange(margins.shape[1])], k
 
 
 def braking_situation(situation: Situation, system: System, x: np.ndarray) -> Situation:
@@ -261,6 +261,7 @@ class Brake:
         #: the rows of the second order (all but the joint speeds), for the bounded law
         self._second = np.array([kind != "velocity" for kind in ocp.state_set.kinds])
         self._obstacles: tuple | None = None  # what _env formed, for the obstacles it was formed for
+        self._static_envs: tuple[np.ndarray, np.ndarray] | None = None  # (env, its check points')
         self._kept_rate = max(rates)  # the rate whose stop :meth:`stop_after` found last
 
     def law(self, x: np.ndarray, rate: float, t: float = 0.0) -> np.ndarray:
@@ -333,7 +334,8 @@ class Brake:
         """The smallest relative margin of any state constraint at state x, ``t`` seconds from
         now (obstacles moving as predicted), and its row."""
         cs = self.ocp.current_state_set
-        return _nearest(cs.margins(cs(x, self._env(t)[0])))
+        margin, k = _nearest(cs.margins(cs(x, self._env(t)[0]))[:, None])
+        return float(margin[0]), int(k[0])
 
     def _at_rest(self, x: np.ndarray) -> bool:
         """Whether the object's speed at state x is below :data:`REST_SPEED`."""
@@ -345,13 +347,18 @@ class Brake:
         margin of any state constraint at its check points and its end, with its row."""
         ocp, cs = self.ocp, self.ocp.current_state_set
         h, checks = ocp.h, ocp.config.checks
-        envs = np.column_stack([self._env(t + (j + 1) / checks * h)[0] for j in range(checks)])
+        env = self._env(t + 1 / checks * h)[0]  # the first check point's (j = 0 below)
+        if self._obstacles[-1]:  # moving: each check point's own
+            envs = np.column_stack([env] + [self._env(t + (j + 1) / checks * h)[0] for j in range(1, checks)])
+        else:  # the same at every check point and every t
+            if self._static_envs is None or self._static_envs[0] is not env:
+                self._static_envs = (env, np.tile(env[:, None], (1, checks)))
+            envs = self._static_envs[1]
         x_next, g = self._interval_call(x, u, ocp.situation.theta, envs)
         column = (cs.lower[:, None], cs.upper[:, None], cs.scale[:, None])  # every check point at once
-        margins = relative_margins(g.reshape(len(cs.lower), checks), *column)
+        margins, rows = _nearest(relative_margins(g.reshape(len(cs.lower), checks), *column))
         worst, row = np.inf, 0
-        for j in range(checks):
-            margin, k = _nearest(margins[:, j])
+        for margin, k in zip(margins.tolist(), rows.tolist(), strict=True):
             if not margin >= worst:  # also catches NaN
                 worst, row = margin, k
         return x_next, worst, row
