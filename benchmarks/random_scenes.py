@@ -161,6 +161,7 @@ def main() -> int:
             goal = np.asarray(sc.object_pose_des[:2]) - np.asarray(sc.object_pose0[:2])
             base = {
                 "team": team,
+                "solver": args.solver,
                 "scene": k,
                 "spheres": len(sc.obstacles),
                 "distance": float(np.linalg.norm(goal)),
@@ -223,6 +224,8 @@ def main() -> int:
         other = _merged(args.against)
         for team in args.team:
             done = {r["scene"] for r in rows if r["team"] == team}
+            if not done:
+                continue
             both = [r for r in other if r["team"] == team and r["scene"] in done]
             mine = [r for r in rows if r["team"] == team and r["scene"] in {o["scene"] for o in both}]
             print(f"\n{team}, the same {len(both)} scenes side by side:")
@@ -253,7 +256,11 @@ def summary(rows: list[dict], teams: list[str], solver: str, guided: bool) -> No
     """Per team: outcomes by kind, safety, and with the guide the planner's figures."""
     for team in teams:
         mine = [r for r in rows if r["team"] == team]
+        if not mine:
+            continue
         n = len(mine)
+        # the solver each row records (rows of studies before it was recorded: the one given)
+        solver = ", ".join(sorted({r.get("solver", solver) for r in mine}))
         kinds: dict[str, int] = {}
         for r in mine:
             kinds[r["outcome"]] = kinds.get(r["outcome"], 0) + 1
