@@ -18,20 +18,12 @@ import pytest
 from coopmpc import load_result
 
 
-def start(out: Path, scenario: str = "paper-1", solver: str = "ipopt") -> subprocess.Popen:
+def start(
+    out: Path, scenario: str = "paper-1", solver: str = "ipopt", extra: tuple[str, ...] = ("--no-plots",)
+) -> subprocess.Popen:
     env = {**os.environ, "COOPMPC_COMPILE": "0"}
-    cmd = [
-        sys.executable,
-        "-m",
-        "coopmpc.cli",
-        "run",
-        scenario,
-        "--solver",
-        solver,
-        "--out",
-        str(out),
-        "--no-plots",
-    ]
+    cmd = [sys.executable, "-m", "coopmpc.cli", "run", scenario, "--solver", solver, "--out", str(out)]
+    cmd += extra
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
@@ -68,6 +60,20 @@ def test_a_signal_during_the_build_stops_at_once_and_says_so(tmp_path):
     assert proc.returncode == 143, err[-2000:]
     assert "before any sample" in err
     assert not (tmp_path / "result.npz").exists()
+
+
+def test_a_signal_while_auditing_and_drawing_keeps_the_complete_run_and_says_so(tmp_path):
+    proc = start(tmp_path, solver="rti", extra=("--duration", "3"))  # then the audit and ten plots
+    for line in proc.stderr:
+        if "auditing every constraint" in line:
+            break
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-2000:]
+    assert "stopped while auditing and drawing; the run is complete and kept" in err
+    assert "before any sample" not in err
+    result = load_result(tmp_path)
+    assert result.complete and len(result.t_sample) == 30
 
 
 def test_a_second_ctrl_c_exits_at_once_leaving_no_temporary_file(tmp_path):

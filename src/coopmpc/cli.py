@@ -54,6 +54,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from coopmpc import build, progress_printer, simulate
     from coopmpc.analysis.metrics import format_metrics
     from coopmpc.analysis.plots import plot_result
+    from coopmpc.interrupts import Interrupted
     from coopmpc.scenario import load_scenario
     from coopmpc.solvers import validate_options
 
@@ -78,15 +79,19 @@ def _cmd_run(args: argparse.Namespace) -> int:
         f" for {args.duration or scenario.controller.duration} s; results in {out}/",
         file=sys.stderr,
     )
-    problem = build(scenario)
-    result = simulate(
-        problem,
-        solver=args.solver,
-        duration=args.duration,
-        out_dir=out,
-        progress=None if args.quiet else progress_printer(),
-        solver_options=options,
-    )
+    try:
+        problem = build(scenario)
+        result = simulate(
+            problem,
+            solver=args.solver,
+            duration=args.duration,
+            out_dir=out,
+            progress=None if args.quiet else progress_printer(),
+            solver_options=options,
+        )
+    except Interrupted as e:  # in the loop simulate keeps the samples done and returns
+        print(f"\n{e.name}: stopped before any sample was computed; nothing to keep", file=sys.stderr)
+        return e.exit_code
     stopped = result.meta.get("signal")
     if stopped:  # out at once: the audit and the plots can wait for 'coopmpc plot'
         print(
@@ -94,10 +99,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
             f"({out / 'result.npz'}); 'coopmpc plot {out}' audits and draws it"
         )
         return 128 + getattr(signal, stopped)
-    metrics = _write_metrics(result, out)
-    if not args.no_plots:
-        log.info("drawing the plots into %s", out)
-        plot_result(result, out)
+    try:
+        metrics = _write_metrics(result, out)
+        if not args.no_plots:
+            log.info("drawing the plots into %s", out)
+            plot_result(result, out)
+    except Interrupted as e:  # the run itself is whole and saved
+        print(
+            f"\n{e.name}: stopped while auditing and drawing; the run is complete and kept "
+            f"({out / 'result.npz'}); 'coopmpc plot {out}' audits and draws it",
+            file=sys.stderr,
+        )
+        return e.exit_code
     print(format_metrics(metrics))
     print(f"result: {out / 'result.npz'}" + ("" if args.no_plots else f"; plots: {out}/*.png"))
     return 0 if metrics.ok else 1
@@ -337,8 +350,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with interruptible():
             return args.func(args)
-    except Interrupted as e:
-        print(f"\n{e.name}: stopped before any sample was computed; nothing to keep", file=sys.stderr)
+    except Interrupted as e:  # files are written whole or not at all
+        print(f"\n{e.name}: stopped; no file is left half-written", file=sys.stderr)
         return e.exit_code
     except ScenarioError as e:
         print(f"error: {e}", file=sys.stderr)
