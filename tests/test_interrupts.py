@@ -35,6 +35,16 @@ def wait_for_samples(proc: subprocess.Popen, samples: int = 2) -> None:
     raise AssertionError("the run ended before it was signalled")
 
 
+def signal_after(proc: subprocess.Popen, text: str, sig: int, timeout: float) -> str:
+    """Read the log until a line with ``text``, then send ``sig``; the rest of stderr."""
+    for line in proc.stderr:
+        if text in line:
+            break
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=timeout)
+    return err
+
+
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_signal_during_the_loop_stops_it_with_a_whole_result(tmp_path, sig, code):
     proc = start(tmp_path)
@@ -52,11 +62,8 @@ def test_a_signal_during_the_loop_stops_it_with_a_whole_result(tmp_path, sig, co
 
 def test_a_signal_during_the_build_stops_at_once_and_says_so(tmp_path):
     proc = start(tmp_path, "ground-4-3d")  # seconds of symbolic work before the first sample
-    for line in proc.stderr:  # built; now transcribing the OCP and setting up IPOPT
-        if "running ground-4-3d" in line:
-            break
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
+    # built; now transcribing the OCP and setting up IPOPT
+    err = signal_after(proc, "running ground-4-3d", signal.SIGTERM, timeout=120)
     assert proc.returncode == 143, err[-2000:]
     assert "before any sample" in err
     assert not (tmp_path / "result.npz").exists()
@@ -64,11 +71,7 @@ def test_a_signal_during_the_build_stops_at_once_and_says_so(tmp_path):
 
 def test_a_signal_while_auditing_and_drawing_keeps_the_complete_run_and_says_so(tmp_path):
     proc = start(tmp_path, solver="rti", extra=("--duration", "3"))  # then the audit and ten plots
-    for line in proc.stderr:
-        if "auditing every constraint" in line:
-            break
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    err = signal_after(proc, "auditing every constraint", signal.SIGINT, timeout=60)
     assert proc.returncode == 130, err[-2000:]
     assert "stopped while auditing and drawing; the run is complete and kept" in err
     assert "before any sample" not in err
