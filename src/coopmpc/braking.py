@@ -48,7 +48,7 @@ import daqp
 import numpy as np
 
 from coopmpc.codegen import NumpyCall, compile_functions
-from coopmpc.constraints import OBSTACLE_ENV, obstacle_env, relative_margins, row_rates
+from coopmpc.constraints import OBSTACLE_ENV, obstacle_env, row_rates
 from coopmpc.ocp import OptimalControlProblem, Situation
 from coopmpc.solvers import Solution, make_backend
 from coopmpc.solvers.condensing import DAQP_INF
@@ -347,16 +347,15 @@ class Brake:
         margin of any state constraint at its check points and its end, with its row."""
         ocp, cs = self.ocp, self.ocp.current_state_set
         h, checks = ocp.h, ocp.config.checks
-        env = self._env(t + 1 / checks * h)[0]  # the first check point's (j = 0 below)
+        env = self._env(t)[0]
         if self._obstacles[-1]:  # moving: each check point's own
-            envs = np.column_stack([env] + [self._env(t + (j + 1) / checks * h)[0] for j in range(1, checks)])
+            envs = np.column_stack([self._env(t + (j + 1) / checks * h)[0] for j in range(checks)])
         else:  # the same at every check point and every t
             if self._static_envs is None or self._static_envs[0] is not env:
                 self._static_envs = (env, np.tile(env[:, None], (1, checks)))
             envs = self._static_envs[1]
         x_next, g = self._interval_call(x, u, ocp.situation.theta, envs)
-        column = (cs.lower[:, None], cs.upper[:, None], cs.scale[:, None])  # every check point at once
-        margins, rows = _nearest(relative_margins(g.reshape(len(cs.lower), checks), *column))
+        margins, rows = _nearest(cs.margins(g.reshape(len(cs.lower), checks)))  # every check point at once
         worst, row = np.inf, 0
         for margin, k in zip(margins.tolist(), rows.tolist(), strict=True):
             if not margin >= worst:  # also catches NaN

@@ -182,7 +182,10 @@ class ConstraintSet:
         return ca.Function(f"{self.function.name()}_rows", [x, env], [g], ["x", "env"], ["g"])
 
     def margins(self, g: np.ndarray) -> np.ndarray:
-        """Each row's relative distance to its nearer bound (:func:`relative_margins`)."""
+        """Each row's relative distance to its nearer bound (:func:`relative_margins`); g one
+        state's rows, or several states' as columns."""
+        if np.ndim(g) == 2:
+            return relative_margins(g, self.lower[:, None], self.upper[:, None], self.scale[:, None])
         return relative_margins(g, self.lower, self.upper, self.scale)
 
     def nearest(self, g: np.ndarray, count: int = 3) -> list[tuple[str, float]]:
