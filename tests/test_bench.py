@@ -40,11 +40,18 @@ def test_table_has_every_column():
     assert all(c in text.splitlines()[0] for c, _ in COLUMNS)
 
 
-def test_qp_variants_give_a_row_per_qp_solver_of_sqp_and_rti_only():
+def test_solver_option_variants_give_a_row_each_for_the_back_ends_that_have_the_option():
     from coopmpc.bench import run_benchmark
 
-    rows = run_benchmark(["paper-1"], ["ipopt", "rti"], duration=0.3, qps=["daqp", "hpipm"])
-    assert [(r["solver"], r["qp"]) for r in rows] == [("ipopt", "-"), ("rti", "daqp"), ("rti", "hpipm")]
+    options = {"qp": ["daqp", "hpipm"], "sensitivities": ["frozen"]}
+    rows = run_benchmark(["paper-1"], ["ipopt", "sqp", "rti"], duration=0.3, options=options)
+    assert [(r["solver"], r["qp"], r["sensitivities"]) for r in rows] == [
+        ("ipopt", "-", "-"),
+        ("sqp", "daqp", "-"),
+        ("sqp", "hpipm", "-"),
+        ("rti", "daqp", "frozen"),
+        ("rti", "hpipm", "frozen"),
+    ]
     assert all(r["fallbacks"] == 0 and r["violations"] == 0 for r in rows)
     assert all(r["speed-up"].endswith("x") for r in rows)  # each against the one ipopt row
 
@@ -70,3 +77,5 @@ def test_an_unknown_switch_is_named():
 
     with pytest.raises(ValueError, match="no switch.*choose from"):
         run_benchmark(["paper-1"], ["rti"], switches={"midpoint": [True]})
+    with pytest.raises(ValueError, match="no solver option.*choose from"):
+        run_benchmark(["paper-1"], ["rti"], options={"sensitivity": ["frozen"]})

@@ -77,6 +77,60 @@ def test_substep_midpoints_lie_on_the_trajectory(scenario):
     assert errors[0] / errors[1] > 10 and errors[1] / errors[2] > 10, errors
 
 
+def step_jacobian(F: ca.Function) -> ca.Function:
+    """(x, u, theta) -> (d[x_next; vec x_sub]/d(x, u, theta), x_next, x_sub), by CasADi's AD of
+    F called (MX), as in the transcription."""
+    args = [ca.MX.sym(F.name_in(k), F.sparsity_in(k)) for k in range(F.n_in())]
+    x_next, x_sub = F(*args)
+    out = ca.vertcat(x_next, ca.vec(x_sub))
+    return ca.Function("J", args, [ca.jacobian(out, ca.vertcat(*args)), x_next, x_sub])
+
+
+@pytest.mark.parametrize("midpoints", [False, True])
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_frozen_sensitivities_are_exact_for_a_linear_model(substeps, midpoints):
+    """f(x, u, theta) = A x + B u + T theta: its Jacobian is the same at every stage, so freezing
+    it per substep changes nothing."""
+    rng = np.random.default_rng(substeps)
+    A, B, T = rng.standard_normal((5, 5)), rng.standard_normal((5, 3)), rng.standard_normal((5, 2))
+    x, u, th = ca.MX.sym("x", 5), ca.MX.sym("u", 3), ca.MX.sym("theta", 2)
+    f = ca.Function("f", [x, u, th], [ca.mtimes(A, x) + ca.mtimes(B, u) + ca.mtimes(T, th)])
+    point = [rng.standard_normal(5), rng.standard_normal(3), rng.standard_normal(2)]
+    exact, frozen = (
+        [np.array(v) for v in step_jacobian(rk4_step(f, 0.3, substeps, ca.MX, midpoints, s))(*point)]
+        for s in ("exact", "frozen")
+    )
+    for a, b in zip(exact, frozen, strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("midpoints", [False, True])
+def test_frozen_sensitivities_converge_to_the_exact_ones(scenario, midpoints):
+    """On the paper's nonlinear model, moving: F's value is untouched, and the frozen Jacobian's
+    error (relative to d x_next/dz - I, the part the step adds) falls with the step at least
+    as fast as the step (it is O(h) of the change of f's Jacobian over a substep)."""
+    system = scenario.system
+    x = moving_state(scenario)
+    u = system.holding_wrench(x) + np.array([3, 2, 1, 0.3, 3, 2, -1, 0.2])
+    point = [x, u, np.array(system.theta_nominal)]
+    errors = []
+    for h in (0.1, 0.01):
+        exact, frozen = (
+            [np.array(v) for v in step_jacobian(rk4_step(system.f_param, h, 2, ca.MX, midpoints, s))(*point)]
+            for s in ("exact", "frozen")
+        )
+        np.testing.assert_array_equal(frozen[1], exact[1])
+        np.testing.assert_array_equal(frozen[2], exact[2])
+        J, Jz = exact[0], frozen[0]
+        errors.append(np.abs(Jz - J).max() / np.abs(J - np.eye(*J.shape)).max())
+    assert errors[0] > 0 and errors[1] < errors[0] / 10, errors
+
+
+def test_frozen_sensitivities_need_mx(scenario):
+    with pytest.raises(ValueError, match="sym=ca.MX"):
+        rk4_step(scenario.system.f_param, 0.1, 2, ca.SX, sensitivities="frozen")
+
+
 def test_midpoints_check_the_speed_bounds_in_the_middle_of_every_substep(scenario):
     """``controller.check_midpoints``: the speed rows at every substep's middle join the rows of
     every stage (with their bounds and slacks) and rti's first-interval check; the other rows

@@ -33,6 +33,7 @@ COLUMNS = (
     ("check stop", "{}"),
     ("solver", "{}"),
     ("qp", "{}"),
+    ("sensitivities", "{}"),
     ("median ms", "{:.1f}"),
     ("p95 ms", "{:.1f}"),
     ("max ms", "{:.1f}"),
@@ -95,8 +96,9 @@ def _com_shifted(scenario: Scenario, distance: float) -> list[float]:
 #: The solver option of every benchmark run: times are measured on the compiled code.
 WAIT = {"wait_for_compiler": True}
 
-#: The back-ends with a QP solver to choose (``--qp``).
-QP_BACKENDS = ("sqp", "rti")
+#: solver options the benchmark compares (``--qp``, ``--sensitivities``): option -> the back-ends
+#: that have it; the other back-ends' rows show "-"
+OPTION_VARIANTS = {"qp": ("sqp", "rti"), "sensitivities": ("rti",)}
 
 #: The named plant perturbations of ``coopmpc bench --plant``.
 PERTURBATIONS = ("nominal", "mass+30", "mass-30", "com", "noise", "push")
@@ -112,8 +114,8 @@ def run_benchmark(
     plants: list[str] | None = None,
     softness: list[bool] | None = None,
     estimators: list[bool] | None = None,
-    qps: list[str] | None = None,
     switches: dict[str, list[bool]] | None = None,
+    options: dict[str, list[str]] | None = None,
 ) -> list[dict]:
     """Run every (scenario, collision formulation, situation, plant, solver); one row each.
 
@@ -124,16 +126,18 @@ def run_benchmark(
     ``softness``: True softens the state constraints (``controller.soft_constraints``), False
     keeps them hard; None keeps the scenario's. ``estimators``: True runs the load estimator
     (``controller.estimator`` with its defaults unless the scenario sets one), False none.
-    ``qps``: the QP solvers of ``sqp`` and ``rti`` (their option ``qp``: ``daqp``, ``hpipm``,
-    ``auto``), one row each; None keeps ``auto``. ``switches``: for a column of
-    :data:`SWITCHES` (``midpoints``, ``check stop``), the values of its controller field to
-    compare, one row each; a column not given keeps the scenario's.
+    ``switches``: for a column of :data:`SWITCHES` (``midpoints``, ``check stop``), the values of
+    its controller field to compare, one row each; a column not given keeps the scenario's.
+    ``options``: for a solver option of :data:`OPTION_VARIANTS` (``qp``: ``daqp``, ``hpipm``,
+    ``auto``; ``sensitivities``: ``exact``, ``frozen``), its values to compare, one row each for
+    the back-ends that have it; an option not given keeps the back-end's default.
     """
     rows = []
-    switches = switches or {}
-    unknown = sorted(set(switches) - set(SWITCHES))
-    if unknown:
-        raise ValueError(f"no switch {unknown}: choose from {sorted(SWITCHES)}")
+    switches, options = switches or {}, options or {}
+    for given, known, what in ((switches, SWITCHES, "switch"), (options, OPTION_VARIANTS, "solver option")):
+        unknown = sorted(set(given) - set(known))
+        if unknown:
+            raise ValueError(f"no {what} {unknown}: choose from {sorted(known)}")
     for name in scenarios:
         loaded = load_scenario(name)
         for collision, param, soft, plant, estimate, *turned in itertools.product(
@@ -166,7 +170,12 @@ def run_benchmark(
                 for column, (field, _) in SWITCHES.items()
             }
             for solver in solvers:
-                for qp in (qps or [None]) if solver in QP_BACKENDS else [None]:
+                choices = [
+                    options.get(option) if solver in backends and options.get(option) else [None]
+                    for option, backends in OPTION_VARIANTS.items()
+                ]
+                for chosen in itertools.product(*choices):
+                    given = {k: v for k, v in zip(OPTION_VARIANTS, chosen, strict=True) if v is not None}
                     parts = (
                         name,
                         sc.controller.collision,
@@ -177,18 +186,24 @@ def run_benchmark(
                         *(f"{short}{turned_on[column]}" for column, (_, short) in SWITCHES.items()),
                         solver,
                     )
-                    label = "-".join(parts + ((qp,) if qp else ()))
+                    label = "-".join(parts + tuple(given.values()))
                     out = out_dir / label if out_dir else None
-                    options = {**WAIT, "qp": qp} if qp else WAIT
                     row = _measure(
-                        problem, name, sc.controller.collision, situation, solver, duration, out, options
+                        problem,
+                        name,
+                        sc.controller.collision,
+                        situation,
+                        solver,
+                        duration,
+                        out,
+                        {**WAIT, **given},
                     )
                     extra = {
                         "plant": plant,
                         "constraints": constraints,
                         "estimator": estimator,
                         **turned_on,
-                        "qp": qp or "-",
+                        **{option: given.get(option, "-") for option in OPTION_VARIANTS},
                     }
                     rows.append({**row, **extra})
     variant = ("scenario", "collision", "situation", "constraints", "plant", "estimator", *SWITCHES)
@@ -273,6 +288,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         ("--estimator", ["off", "on"], "the load estimator off or on (default: the scenario's)"),
         ("--qp", ["auto", "daqp", "hpipm"], "the QP solvers of sqp and rti, one row each (default: auto)"),
         (
+            "--sensitivities",
+            ["exact", "frozen"],
+            "how rti's linearisation differentiates the RK4 step, one row each (default: exact)",
+        ),
+        (
             "--midpoints",
             ["off", "on"],
             "speed bounds checked in the middle of every RK4 substep as well, off or on (default: the "
@@ -331,8 +351,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         args.plant,
         softness,
         estimators,
-        args.qp,
         switches,
+        {option: getattr(args, option) for option in OPTION_VARIANTS if getattr(args, option) is not None},
     )
     print(format_table(rows))
     if args.json:

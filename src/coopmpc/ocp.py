@@ -64,11 +64,21 @@ from coopmpc.constraints import (
     state_constraints,
 )
 from coopmpc.object import OBJECT_PARAMETERS
-from coopmpc.system import System
+from coopmpc.system import CALL_DERIVATIVES, System
+
+#: how the RK4 step's derivatives are formed: ``exact`` (f's Jacobian at every stage, the
+#: derivative of the step itself) or ``frozen`` (f's Jacobian at each substep's start only:
+#: :func:`frozen_sensitivities`)
+Sensitivities = Literal["exact", "frozen"]
 
 
 def rk4_step(
-    f: ca.Function, h: float, substeps: int, sym: type = ca.SX, midpoints: bool = False
+    f: ca.Function,
+    h: float,
+    substeps: int,
+    sym: type = ca.SX,
+    midpoints: bool = False,
+    sensitivities: Sensitivities = "exact",
 ) -> ca.Function:
     """F(x, u) -> (x_next, x_sub): the state after h under constant u by ``substeps`` RK4 steps.
 
@@ -81,7 +91,24 @@ def rk4_step(
     ``sym=ca.MX`` f stays a function call, so derivatives of F are chained through
     the derivatives of f instead of being expanded (much smaller generated code).
     Inputs of f after ``(x, u)`` (the parameters theta of ``System.f_param``) are passed on.
+    ``sensitivities="frozen"`` (MX only) gives F the Jacobian of :func:`frozen_sensitivities`.
     """
+    if sensitivities == "frozen":
+        if sym is not ca.MX:
+            raise ValueError(
+                "rk4_step: frozen sensitivities need sym=ca.MX (SX inlines f and its derivatives)"
+            )
+        exact = rk4_step(f, h, substeps, ca.MX, midpoints)
+        jac = frozen_sensitivities(f, exact, h / substeps, substeps, midpoints)
+        args = [ca.MX.sym(exact.name_in(k), exact.sparsity_in(k)) for k in range(exact.n_in())]
+        return ca.Function(
+            "F",
+            args,
+            exact(*args),
+            exact.name_in(),
+            exact.name_out(),
+            {**CALL_DERIVATIVES, "custom_jacobian": jac},
+        )
     x = sym.sym("x", f.size1_in(0))
     u = sym.sym("u", f.size1_in(1))
     extra = [sym.sym(f.name_in(k), f.size1_in(k)) for k in range(2, f.n_in())]
@@ -102,6 +129,59 @@ def rk4_step(
     x_sub = ca.horzcat(*interior) if interior else sym.zeros(x.shape[0], 0)
     names = ["x", "u"] + [f.name_in(k) for k in range(2, f.n_in())]
     return ca.Function("F", [x, u, *extra], [xk, x_sub], names, ["x_next", "x_sub"])
+
+
+def frozen_sensitivities(
+    f: ca.Function, F: ca.Function, dt: float, substeps: int, midpoints: bool
+) -> ca.Function:
+    """A custom Jacobian for the RK4 step F of :func:`rk4_step`: f's Jacobian evaluated once per
+    substep, at its start, instead of at its four stages.
+
+    Over a substep from x_a, the sensitivity S = dx/d(x_0, u, theta) is carried by RK4 on the
+    variational equation with f's Jacobian ``[A B Theta]`` frozen at x_a,
+    ``S' = A S + [0 B Theta]`` (acados' integrators reuse their Jacobian across stages the same
+    way). Exact where f is linear; otherwise off by O(dt) of the change of f's Jacobian over
+    a substep, while F's value is untouched: a step with these derivatives is an inexact
+    Newton step, whose fixed points still satisfy the dynamics exactly. A substep's middle
+    (``midpoints``) takes the Hermite interpolant's derivative with A frozen alike. One
+    Jacobian of f per substep instead of four: what ``rti``'s linearisation of the large teams
+    is made of (docs/solvers.md).
+    """
+    names = [F.name_in(k) for k in range(F.n_in())]
+    args = [ca.MX.sym(n, F.sparsity_in(k)) for k, n in enumerate(names)]
+    x, u, extra = args[0], args[1], args[2:]
+    out_next, out_sub = (ca.MX.sym("out_" + F.name_out(k), F.sparsity_out(k)) for k in range(2))
+    nx, widths = x.shape[0], [a.shape[0] for a in args]
+    nz = sum(widths)
+    jac_f = f.jacobian()
+    # the substeps' starts: x, then the interior ends (every second column with midpoints)
+    ends = [out_sub[:, 2 * j + 1 if midpoints else j] for j in range(substeps - 1)]
+    S = ca.horzcat(ca.MX.eye(nx), ca.MX(nx, nz - nx))
+    interior = []
+    for j, x_a in enumerate([x, *ends]):
+        A, *rest = jac_f(x_a, u, *extra, f(x_a, u, *extra))[: len(args)]
+        E = ca.horzcat(ca.MX(nx, nx), *rest)
+        k1 = ca.mtimes(A, S) + E
+        k2 = ca.mtimes(A, S + dt / 2 * k1) + E
+        k3 = ca.mtimes(A, S + dt / 2 * k2) + E
+        k4 = ca.mtimes(A, S + dt * k3) + E
+        S_end = S + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        if midpoints:
+            interior.append((S + S_end) / 2 + dt / 8 * ca.mtimes(A, S - S_end))
+        if j < substeps - 1:
+            interior.append(S_end)
+        S = S_end
+    S_sub = ca.vertcat(*interior) if interior else ca.MX(0, nz)
+    offsets = np.concatenate([[0], np.cumsum(widths)]).tolist()
+    blocks = ca.horzsplit(S, offsets) + ca.horzsplit(S_sub, offsets)
+    jac_names = [f"jac_{F.name_out(i)}_{n}" for i in range(2) for n in names]
+    return ca.Function(
+        "jac_F",
+        [*args, out_next, out_sub],
+        blocks,
+        [*names, "out_" + F.name_out(0), "out_" + F.name_out(1)],
+        jac_names,
+    )
 
 
 def linearisation(
@@ -755,11 +835,12 @@ class OptimalControlProblem:
         return blocks
 
     def transcribe(
-        self, sym: type = ca.SX, layout: OcpLayout | None = None
+        self, sym: type = ca.SX, layout: OcpLayout | None = None, sensitivities: Sensitivities = "exact"
     ) -> tuple[dict, np.ndarray, np.ndarray, list[bool], list[int]]:
         """The NLP with hard state constraints, with ``sym`` (SX: every function inlined; MX:
         calls to F and the constraints), its decision variables laid out by ``layout`` (default
-        :attr:`layout`; the soft layout leaves room for the slacks).
+        :attr:`layout`; the soft layout leaves room for the slacks), the RK4 step's derivatives
+        formed as ``sensitivities`` says (MX only; :func:`rk4_step`).
 
         Constraint order is stage-wise, ``[gap_0, c_0, gap_1, c_1, ..., gap_{N-1}, c_{N-1}]``
         with ``gap_k = x_{k+1} - F(x_k, u_k)`` and ``c_k`` the rows of :meth:`_stage_blocks`,
@@ -773,7 +854,7 @@ class OptimalControlProblem:
         if sym is ca.SX:
             F = self.F
         else:
-            F = rk4_step(self.system.f_param, self.h, cfg.rk_substeps, sym, cfg.midpoints)
+            F = rk4_step(self.system.f_param, self.h, cfg.rk_substeps, sym, cfg.midpoints, sensitivities)
         layout = layout or self.layout
         W = sym.sym("w", layout.nw)
         p_in = sym.sym("p", self.params.size)

@@ -62,7 +62,7 @@ from coopmpc.codegen import (
     still_compiling,
     wait_for_compiler,
 )
-from coopmpc.ocp import OptimalControlProblem
+from coopmpc.ocp import OptimalControlProblem, Sensitivities
 from coopmpc.solvers import Backend, BackendOptions, Solution, judged, register
 from coopmpc.solvers.condensing import CondensedQP
 
@@ -131,6 +131,16 @@ class SqpOptions(BackendOptions):
     hpipm: HpipmOptions = HpipmOptions()
 
 
+class RtiOptions(SqpOptions):
+    """Options of ``rti``: those of ``sqp``, and how its linearisation differentiates the RK4 step."""
+
+    sensitivities: Sensitivities = Field(
+        "exact",
+        description="exact (f's Jacobian at every RK4 stage) or frozen (at each substep's start only: "
+        "an inexact linearisation, a quarter of the model's derivatives; docs/solvers.md)",
+    )
+
+
 @contextlib.contextmanager
 def _silenced_stdout() -> Iterator[None]:
     """Silence the C-level standard output (CasADi's HPIPM interface prints its set-up there)."""
@@ -167,6 +177,20 @@ class GaussNewtonQP:
         lin = ca.Function(
             "coopmpc_lin", [w, p], [nlp["g"], ca.jacobian(nlp["g"], w), ca.gradient(nlp["f"], w)]
         )
+        functions = [lin]
+        if options.get("sensitivities", "exact") == "frozen":
+            # rti's one step per sample; convergence (the first call, a rescue by sqp) keeps the
+            # exact derivatives: the l1 merit of the exact problem does not descend along
+            # inexact steps near its solution, and full inexact steps from a cold start diverge
+            frozen = ocp.transcribe(ca.MX, sensitivities="frozen")[0]
+            jac = ca.jacobian(frozen["g"], frozen["x"])
+            functions.append(
+                ca.Function(
+                    "coopmpc_lin_frozen",
+                    [frozen["x"], frozen["p"]],
+                    [frozen["g"], jac, ca.gradient(frozen["f"], frozen["x"])],
+                )
+            )
         # the residuals, and the path constraints of the first interval run from the measured
         # state x(t_i) = p[:nx] with u_0 (what the plant meets next; rti checks them)
         first = ocp.interval_constraints()
@@ -174,10 +198,15 @@ class GaussNewtonQP:
         res = ca.Function(
             "coopmpc_res", [w, p], [nlp["g"], nlp["f"], first(p[:nx], w[ocp.layout.u_index(0)], p)]
         )
+        functions.append(res)
         if options["compile"]:
-            lin, res = compile_functions([lin, res], options["wait_for_compiler"])
-        self.lin, self.res = lin, res
-        self._lin_np, self._res_np = NumpyCall(lin), NumpyCall(res)
+            functions = compile_functions(functions, options["wait_for_compiler"])
+        self.lin, *step_lin, self.res = functions
+        #: the linearisation of rti's step per sample (the frozen one, or the same as lin)
+        self.step_lin = step_lin[0] if step_lin else self.lin
+        self._lin_np, self._step_lin_np, self._res_np = (
+            NumpyCall(fn) for fn in (self.lin, self.step_lin, self.res)
+        )
         N, nx, nu = ocp.N, ocp.system.nx, ocp.system.nu
         qp_solver = options["qp"]
         if qp_solver == "auto":
@@ -310,6 +339,12 @@ class GaussNewtonQP:
         g, A, grad = self._lin_np(w, p)
         return g, A, grad
 
+    def linearise_step(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`linearise` for a real-time step: with ``sensitivities: frozen`` the RK4 step's
+        derivatives from f's Jacobian at each substep's start (:func:`~coopmpc.ocp.frozen_sensitivities`)."""
+        g, A, grad = self._step_lin_np(w, p)
+        return g, A, grad
+
     def residuals(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
         """(g, J, the first interval's path constraints run from x(t_i)) at (w, p)."""
         g, J, first = self._res_np(w, p)
@@ -397,7 +432,7 @@ class _SqpBase:
     Options: ClassVar[type[SqpOptions]] = SqpOptions
 
     def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
-        checked = SqpOptions.model_validate(options)
+        checked = self.Options.model_validate(options)
         merged = {**checked.model_dump(), "hpipm": checked.hpipm.casadi()}
         self.options = merged
         self.ocp = ocp
@@ -406,11 +441,11 @@ class _SqpBase:
 
     def compiling(self) -> bool:
         """Whether a function still runs in CasADi's virtual machine while it is compiled."""
-        return still_compiling((self.gn.lin, self.gn.res))
+        return still_compiling((self.gn.lin, self.gn.step_lin, self.gn.res))
 
     def wait_for_compiler(self) -> None:
         """Wait for the functions compiled in the background."""
-        wait_for_compiler((self.gn.lin, self.gn.res))
+        wait_for_compiler((self.gn.lin, self.gn.step_lin, self.gn.res))
 
     def merit_violation(self, g: np.ndarray, mu: float, elastic: bool) -> float:
         """The violation term of the l1 merit function: ``mu |violation|_1``, with the state rows
@@ -570,6 +605,7 @@ class RtiBackend(_SqpBase):
     """Real-time iteration: one Gauss-Newton SQP step per sample."""
 
     name = "rti"
+    Options: ClassVar[type[SqpOptions]] = RtiOptions
 
     def __init__(self, ocp: OptimalControlProblem, options: dict[str, Any], time_limit: float | None) -> None:
         super().__init__(ocp, options, time_limit)
@@ -633,7 +669,7 @@ class RtiBackend(_SqpBase):
         if self.initialised:  # the first call converges fully, from the measured state
             self.gn.refresh()
             p = self.ocp.parameters(w[self.ocp.layout.x_index(0)])
-            g, A, grad = self.gn.linearise(w, p)
+            g, A, grad = self.gn.linearise_step(w, p)
             self.gn.prepare_step(w, g, A, grad)
             self._prepared = (w, p, g, A, grad, self.ocp.version)
         self._guess = w
@@ -670,7 +706,7 @@ class RtiBackend(_SqpBase):
             p_now = ocp.parameters(x0)
             if not np.array_equal(p_now, p):  # and the parameters, not the bounds alone
                 p = p_now
-                g, A, grad = gn.linearise(w, p)
+                g, A, grad = gn.linearise_step(w, p)
         # the QP with the measured state; the softened QP if the hard one fails
         g[gn.x0_rows] = w[ocp.layout.x_index(0)] - x0
         qp = gn.step(w, g, A, grad)
@@ -685,7 +721,7 @@ class RtiBackend(_SqpBase):
             if steps > opt["max_corrections"] or viol_first == 0.0:
                 break
             # the first interval, which the plant runs next, is inadmissible on the model: correct
-            g, A, grad = gn.linearise(w, p)
+            g, A, grad = gn.linearise_step(w, p)
             qp = gn.step(w, g, A, grad)
             if not qp.ok and ocp.soft is not None:
                 return self.softened(x0, w_guess, start, prep)
