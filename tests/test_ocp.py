@@ -126,6 +126,12 @@ def test_frozen_sensitivities_converge_to_the_exact_ones(scenario, midpoints):
     assert errors[0] > 0 and errors[1] < errors[0] / 10, errors
 
 
+def test_frozen_sensitivities_keep_the_constraint_jacobians_sparsity(ocp):
+    """rti's QP is set up on the exact Jacobian's sparsity, and its frozen steps fill it."""
+    exact, frozen = (ocp.transcribe(ca.MX, sensitivities=s)[0] for s in ("exact", "frozen"))
+    assert ca.jacobian(frozen["g"], frozen["x"]).sparsity() == ca.jacobian(exact["g"], exact["x"]).sparsity()
+
+
 def test_frozen_sensitivities_need_mx(scenario):
     with pytest.raises(ValueError, match="sym=ca.MX"):
         rk4_step(scenario.system.f_param, 0.1, 2, ca.SX, sensitivities="frozen")

@@ -46,6 +46,7 @@ def test_all_back_ends_are_registered():
         ("sqp", {"qp": "hpipm"}),
         ("rti", {"qp": "daqp"}),
         ("rti", {"qp": "hpipm"}),
+        ("rti", {"sensitivities": "frozen"}),  # its first call converges on the exact linearisation
     ],
 )
 def test_back_end_reaches_the_ipopt_solution(problem, name, options):
@@ -259,3 +260,26 @@ def test_rti_cold_start_cut_by_its_time_limit_goes_on_at_the_next_sample(monkeyp
     assert last.success and last.status.startswith(("converged", "time limit: feasible iterate"))
     assert sum(s.iterations for s in sols) <= 2 * uncut.iterations
     assert rti.initialised
+
+
+def test_rti_with_frozen_sensitivities_steps_on_them_and_keeps_the_constraints():
+    """The step per sample is linearised with the frozen sensitivities (its Jacobian differs
+    from the exact one once the team moves); a closed loop of 3 s from paper-1's start takes
+    one step per sample, with no fallback and no violation on the plant."""
+    from coopmpc import simulate
+    from coopmpc.analysis import compute_metrics
+
+    sc = case("paper-1")
+    rti = make_backend("rti", sc.ocp(), {"sensitivities": "frozen"})
+    assert rti.gn.step_lin is not rti.gn.lin
+    ocp = rti.ocp
+    w = ocp.initial_guess(sc.x0)
+    w[ocp.layout.x_index(1)][4:8] += 0.3  # a moving state
+    p = ocp.parameters(sc.x0)
+    exact, frozen = rti.gn.linearise(w, p), rti.gn.linearise_step(w, p)
+    np.testing.assert_array_equal(frozen[0], exact[0])  # the same residuals
+    assert 0 < np.abs(frozen[1] - exact[1]).max() < 0.1 * np.abs(exact[1]).max()
+    result = simulate(sc.problem, solver="rti", duration=3.0, solver_options={"sensitivities": "frozen"})
+    m = compute_metrics(result)
+    assert m.fallbacks == 0 and m.violation_points == 0 and m.u_bound_violations == 0
+    assert np.all(result.iterations[1:] >= 1) and np.median(result.iterations[1:]) == 1

@@ -165,6 +165,12 @@ def _violation(g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
     return float(np.max(_excess(g, lower, upper), initial=0.0))
 
 
+def _linearisation(name: str, nlp: dict) -> ca.Function:
+    """(w, p) -> (g, dg/dw, grad J) of a transcribed NLP."""
+    w = nlp["x"]
+    return ca.Function(name, [w, nlp["p"]], [nlp["g"], ca.jacobian(nlp["g"], w), ca.gradient(nlp["f"], w)])
+
+
 class GaussNewtonQP:
     """Linearisation of the OCP and its QP, built (and compiled) once."""
 
@@ -174,23 +180,13 @@ class GaussNewtonQP:
         self.regularization = options["regularization"]
         nlp, _, _, _, ng_stage = ocp.transcribe(ca.MX)
         w, p = nlp["x"], nlp["p"]
-        lin = ca.Function(
-            "coopmpc_lin", [w, p], [nlp["g"], ca.jacobian(nlp["g"], w), ca.gradient(nlp["f"], w)]
-        )
-        functions = [lin]
+        functions = [_linearisation("coopmpc_lin", nlp)]
         if options.get("sensitivities", "exact") == "frozen":
             # rti's one step per sample; convergence (the first call, a rescue by sqp) keeps the
             # exact derivatives: the l1 merit of the exact problem does not descend along
             # inexact steps near its solution, and full inexact steps from a cold start diverge
             frozen = ocp.transcribe(ca.MX, sensitivities="frozen")[0]
-            jac = ca.jacobian(frozen["g"], frozen["x"])
-            functions.append(
-                ca.Function(
-                    "coopmpc_lin_frozen",
-                    [frozen["x"], frozen["p"]],
-                    [frozen["g"], jac, ca.gradient(frozen["f"], frozen["x"])],
-                )
-            )
+            functions.append(_linearisation("coopmpc_lin_frozen", frozen))
         # the residuals, and the path constraints of the first interval run from the measured
         # state x(t_i) = p[:nx] with u_0 (what the plant meets next; rti checks them)
         first = ocp.interval_constraints()
@@ -219,7 +215,7 @@ class GaussNewtonQP:
         self.eye = ca.DM.eye(ocp.layout.nw)
         self._version = self._cost_version = -1
         self.refresh()
-        _, A, _ = lin(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des))
+        _, A, _ = self.lin(np.zeros(ocp.layout.nw), ocp.parameters(ocp.x_des))
         self.A_sparsity = A.sparsity()
         rows, cols = self.A_sparsity.get_triplet()
         self._A_rows, self._A_cols = np.array(rows, int), np.array(cols, int)
