@@ -1,6 +1,8 @@
 """The controller in a loop of your own, as on a robot: the real-time iteration back-end.
 
-Run with ``python examples/realtime_loop.py [--scenario paper-1] [--duration S]``.
+Run with ``python examples/realtime_loop.py [--scenario paper-1] [--duration S]
+[--sensitivities frozen]`` (the last: f's Jacobian once per RK4 substep in the preparation,
+docs/solvers.md).
 Everything symbolic (the model, the OCP, the compiled linearisation) is built once,
 before the loop; each tick measures the state, calls ``Controller.step`` (the feedback:
 the QP with the measurement), applies the input, and then ``Controller.prepare`` (the
@@ -43,6 +45,12 @@ def main() -> None:
         default=[0.0, -1.0, 0.0],
         help="where the first obstacle is seen to have moved at the same time [m]",
     )
+    parser.add_argument(
+        "--sensitivities",
+        choices=["exact", "frozen"],
+        default="exact",
+        help="how the preparation differentiates the RK4 step (rti's option sensitivities)",
+    )
     args = parser.parse_args()
 
     problem = coopmpc.build(coopmpc.load_scenario(args.scenario))
@@ -51,7 +59,7 @@ def main() -> None:
     ocp = problem.ocp()  # once: model, transcription, constraints
     # once: generated C, compiled or loaded from the cache (waiting for the compiler: a robot
     # would not start on CasADi's virtual machine)
-    backend = make_backend("rti", ocp, {"wait_for_compiler": True})
+    backend = make_backend("rti", ocp, {"wait_for_compiler": True, "sensitivities": args.sensitivities})
     controller = Controller(ocp, backend)
     robot = Plant(problem.system)  # stands in for the robot and its state estimate
     print(f"{problem.name}: built in {time.perf_counter() - built:.1f} s, sampling period {1e3 * h:.0f} ms")
