@@ -256,10 +256,12 @@ def test_a_stalled_plant_ends_the_run_with_a_reason(paper1, monkeypatch):
     assert "nearest constraints:" in result.meta["status"]
 
 
-def test_nan_warnings_are_counted_not_printed(capsys):
+def test_casadi_warnings_are_counted_by_kind_not_printed(capsys):
+    import sys
+
     import casadi as ca
 
-    from coopmpc.simulation import NanWarnings
+    from coopmpc.simulation import CasadiWarnings
 
     x = ca.MX.sym("x")
     solver = ca.nlpsol(
@@ -268,14 +270,34 @@ def test_nan_warnings_are_counted_not_printed(capsys):
         {"x": x, "f": ca.log(x) ** 2},
         {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"},
     )
-    with NanWarnings() as nan:
+    with CasadiWarnings() as warned:
+        warned.t = 1.5
         for _ in range(3):
             solver(x0=-1.0)
-        print("other output", file=__import__("sys").stderr)
+        for index in (7876, 5964):  # as CasADi prints them, numbers differing
+            print(
+                f'CasADi - 2026-12-21 09:59:32 WARNING("ocp:nlp_jac_g failed: Inf detected for output '
+                f'jac_g_x, at nonzero index {index} (row 445, col 662).") [.../oracle_function.cpp:411]',
+                file=sys.stderr,
+            )
+        for _ in range(2):
+            print(
+                'CasADi - 2026-12-21 09:59:30 WARNING("Failed to calculate multipliers") [...]',
+                file=sys.stderr,
+            )
+        print("other output", file=sys.stderr)
     err = capsys.readouterr().err
-    assert nan.count >= 3 and "NaN detected" in nan.first
-    assert "NaN detected" not in err and "other output" in err
-    assert nan.summary().startswith(f"CasADi reported NaN in a model evaluation {nan.count} times")
+    nan = warned.kinds["NaN in a model evaluation"]
+    assert nan.count >= 3 and "NaN detected" in nan.first and nan.t_first == 1.5
+    assert warned.kinds["Inf in a model evaluation"].count == 2
+    assert warned.kinds["Failed to calculate multipliers"].count == 2
+    assert "CasADi" not in err and "other output" in err
+    summary = warned.summary()
+    assert len(summary) == 3 and summary[0].startswith(
+        f"CasADi reported NaN in a model evaluation {nan.count} times"
+    )
+    assert 'CasADi warned "Failed to calculate multipliers" 2 times, first at t = 1.5 s' in summary[2]
+    assert warned.record()["Failed to calculate multipliers"]["count"] == 2
 
 
 def test_prediction_error_margin_is_nil_for_a_perfect_model_and_learns_a_heavier_object(paper1):

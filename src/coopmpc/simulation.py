@@ -14,6 +14,7 @@ result of the steps done, marked incomplete.
 from __future__ import annotations
 
 import logging
+import re
 import sys
 import time
 import warnings
@@ -155,29 +156,57 @@ class Plant:
         return sol.t, sol.y.T
 
 
-class NanWarnings:
-    """Counts CasADi's "NaN detected" warnings instead of printing each one.
+def warning_kind(line: str) -> str:
+    """What a CasADi warning line says, without the numbers that differ from one to the next:
+    "NaN in a model evaluation", "Inf in a model evaluation", or the warning's own message
+    (``WARNING("Failed to calculate multipliers")`` -> "Failed to calculate multipliers")."""
+    for mark in ("NaN", "Inf"):
+        if f"{mark} detected" in line:
+            return f"{mark} in a model evaluation"
+    message = re.search(r'WARNING\("(.*)"\)', line)
+    return re.sub(r"\d+", "#", message.group(1) if message else line.strip())
+
+
+@dataclass
+class WarningCount:
+    """How often one kind of CasADi warning came, its first line and the sample time then."""
+
+    count: int = 0
+    first: str = ""
+    t_first: float | None = None
+
+
+class CasadiWarnings:
+    """Counts CasADi's warnings by kind instead of printing each one.
 
     CasADi writes a warning line to ``sys.stderr`` at every evaluation of a function that
-    returns NaN (a model evaluated at a singular configuration, for instance), which can
-    be thousands of lines in one run. Inside ``with NanWarnings() as nan:`` those lines
-    are counted (``nan.count``, the first kept in ``nan.first``); any other output passes.
+    returns NaN (a model evaluated at a singular configuration, for instance), at every IPOPT
+    solve whose multipliers it cannot recover, and so on: thousands of lines in one run.
+    Inside ``with CasadiWarnings() as warned:`` every line of CasADi's is counted under its
+    :func:`warning_kind` (``warned.kinds``, the first of each kept); any other output passes.
     """
 
-    MARK = "NaN detected"
+    MARK = "CasADi - "
 
     def __init__(self) -> None:
-        self.count, self.first, self.t_first = 0, "", None
+        self.kinds: dict[str, WarningCount] = {}
         self.t: float | None = None  # the sample time the caller is at
         self._buffer = ""
 
-    def __enter__(self) -> NanWarnings:
+    def __enter__(self) -> CasadiWarnings:
         self._stream, sys.stderr = sys.stderr, self
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.flush()
         sys.stderr = self._stream
+
+    def _line(self, line: str) -> None:
+        if self.MARK not in line:
+            self._stream.write(line + "\n")
+            return
+        counted = self.kinds.setdefault(warning_kind(line), WarningCount(0, line.strip(), self.t))
+        counted.count += 1
 
     def write(self, text: str) -> int:
         if not self._buffer and "CasADi" not in text:  # not a warning (a progress bar): at once
@@ -186,29 +215,30 @@ class NanWarnings:
         self._buffer += text
         *lines, self._buffer = self._buffer.split("\n")
         for line in lines:
-            if self.MARK in line:
-                if not self.count:
-                    self.first, self.t_first = line.strip(), self.t
-                self.count += 1
-            else:
-                self._stream.write(line + "\n")
+            self._line(line)
         return len(text)
 
     def flush(self) -> None:
         if self._buffer:
             text, self._buffer = self._buffer, ""
             if self.MARK in text:
-                self.count += 1
+                self._line(text)
             else:
                 self._stream.write(text)
         self._stream.flush()
 
-    def summary(self) -> str | None:
-        """One line for the run (None if there was no such warning)."""
-        if not self.count:
-            return None
-        when = "" if self.t_first is None else f", first at t = {self.t_first:.1f} s"
-        return f"CasADi reported NaN in a model evaluation {self.count} times{when}: {self.first}"
+    def summary(self) -> list[str]:
+        """One line per kind of warning, the most frequent first (none if there was none)."""
+        lines = []
+        for kind, c in sorted(self.kinds.items(), key=lambda item: -item[1].count):
+            when = "" if c.t_first is None else f", first at t = {c.t_first:.1f} s"
+            what = f"reported {kind}" if kind.endswith("model evaluation") else f'warned "{kind}"'
+            lines.append(f"CasADi {what} {c.count} times{when}: {c.first}")
+        return lines
+
+    def record(self) -> dict[str, dict]:
+        """The counts for a result's meta: kind -> {count, first, t_first}."""
+        return {kind: vars(c).copy() for kind, c in self.kinds.items()}
 
 
 @dataclass
@@ -523,11 +553,11 @@ def _run(
     pushes = np.random.default_rng(truth.disturbance_seed)
     # inputs decided but not yet applied (input delay): the start's holding wrench meanwhile
     pending = deque([system.holding_wrench(x, s.theta)] * truth.input_delay)
-    nan = NanWarnings()
+    warned = CasadiWarnings()
     try:
-        with nan:
+        with warned:
             for k in range(steps):
-                t = nan.t = k * h
+                t = warned.t = k * h
                 if world.moving:  # what the robots perceive of the obstacles now
                     controller.set_obstacles(centers=world.centers(t))
                 measured = x if truth.noise_std is None else x + noise.normal(0.0, truth.noise_std)
@@ -568,9 +598,9 @@ def _run(
     finally:
         if guide is not None:
             guide.close()
-    if nan.count:
-        meta["nan_warnings"] = {"count": nan.count, "first": nan.first, "t_first": nan.t_first}
-        print(nan.summary(), file=sys.stderr)
+    if warned.kinds:
+        meta["casadi_warnings"] = warned.record()
+        print("\n".join(warned.summary()), file=sys.stderr)
     with interrupts.deferred():  # written whole, even when a signal arrives now
         result = rec.result(complete, status, time.perf_counter() - wall0)
         if out_path is not None:
