@@ -285,6 +285,7 @@ def test_casadi_warnings_are_counted_by_kind_not_printed(capsys):
                 'CasADi - 2026-12-21 09:59:30 WARNING("Failed to calculate multipliers") [...]',
                 file=sys.stderr,
             )
+        print('CasADi - 2026-12-21 11:11:31 WARNING("KeyboardInterruptException") [...]', file=sys.stderr)
         print("other output", file=sys.stderr)
     err = capsys.readouterr().err
     nan = warned.kinds["NaN in a model evaluation"]
@@ -298,6 +299,7 @@ def test_casadi_warnings_are_counted_by_kind_not_printed(capsys):
     )
     assert 'CasADi warned "Failed to calculate multipliers" 2 times, first at t = 1.5 s' in summary[2]
     assert warned.record()["Failed to calculate multipliers"]["count"] == 2
+    assert "KeyboardInterruptException" not in warned.kinds  # the run reports its interrupt itself
 
 
 def test_prediction_error_margin_is_nil_for_a_perfect_model_and_learns_a_heavier_object(paper1):

@@ -205,6 +205,8 @@ class CasadiWarnings:
         if self.MARK not in line:
             self._stream.write(line + "\n")
             return
+        if "KeyboardInterrupt" in line:  # IPOPT's echo of a Ctrl-C, which the run reports itself
+            return
         counted = self.kinds.setdefault(warning_kind(line), WarningCount(0, line.strip(), self.t))
         counted.count += 1
 
@@ -233,7 +235,8 @@ class CasadiWarnings:
         for kind, c in sorted(self.kinds.items(), key=lambda item: -item[1].count):
             when = "" if c.t_first is None else f", first at t = {c.t_first:.1f} s"
             what = f"reported {kind}" if kind.endswith("model evaluation") else f'warned "{kind}"'
-            lines.append(f"CasADi {what} {c.count} times{when}: {c.first}")
+            times = "once" if c.count == 1 else f"{c.count} times"
+            lines.append(f"CasADi {what} {times}{when}: {c.first}")
         return lines
 
     def record(self) -> dict[str, dict]:
