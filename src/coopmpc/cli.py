@@ -74,12 +74,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     validate_options(solver, {**own, **options})
     out = Path(args.out or Path("runs") / scenario.name)
     _check_writable(out)
-    print(
-        f"coopmpc {__version__}: running {scenario.name} with {args.solver or scenario.controller.solver}"
-        f" for {args.duration or scenario.controller.duration} s; results in {out}/",
-        file=sys.stderr,
-    )
-    try:
+    try:  # from the announcement on (a signal may arrive as soon as it is read), the build's handler
+        print(
+            f"coopmpc {__version__}: running {scenario.name} with {args.solver or scenario.controller.solver}"
+            f" for {args.duration or scenario.controller.duration} s; results in {out}/",
+            file=sys.stderr,
+        )
         problem = build(scenario)
         result = simulate(
             problem,
