@@ -93,22 +93,8 @@ def rk4_step(
     Inputs of f after ``(x, u)`` (the parameters theta of ``System.f_param``) are passed on.
     ``sensitivities="frozen"`` (MX only) gives F the Jacobian of :func:`frozen_sensitivities`.
     """
-    if sensitivities == "frozen":
-        if sym is not ca.MX:
-            raise ValueError(
-                "rk4_step: frozen sensitivities need sym=ca.MX (SX inlines f and its derivatives)"
-            )
-        exact = rk4_step(f, h, substeps, ca.MX, midpoints)
-        jac = frozen_sensitivities(f, exact, h / substeps, substeps, midpoints)
-        args = [ca.MX.sym(exact.name_in(k), exact.sparsity_in(k)) for k in range(exact.n_in())]
-        return ca.Function(
-            "F",
-            args,
-            exact(*args),
-            exact.name_in(),
-            exact.name_out(),
-            {**CALL_DERIVATIVES, "custom_jacobian": jac},
-        )
+    if sensitivities == "frozen" and sym is not ca.MX:
+        raise ValueError("rk4_step: frozen sensitivities need sym=ca.MX (SX inlines f and its derivatives)")
     x = sym.sym("x", f.size1_in(0))
     u = sym.sym("u", f.size1_in(1))
     extra = [sym.sym(f.name_in(k), f.size1_in(k)) for k in range(2, f.n_in())]
@@ -128,7 +114,12 @@ def rk4_step(
         xk, k1 = x_end, k1_end
     x_sub = ca.horzcat(*interior) if interior else sym.zeros(x.shape[0], 0)
     names = ["x", "u"] + [f.name_in(k) for k in range(2, f.n_in())]
-    return ca.Function("F", [x, u, *extra], [xk, x_sub], names, ["x_next", "x_sub"])
+    F = ca.Function("F", [x, u, *extra], [xk, x_sub], names, ["x_next", "x_sub"])
+    if sensitivities == "exact":
+        return F
+    jac = frozen_sensitivities(f, F, dt, substeps, midpoints)
+    options = {**CALL_DERIVATIVES, "custom_jacobian": jac}
+    return ca.Function("F", [x, u, *extra], [xk, x_sub], names, ["x_next", "x_sub"], options)
 
 
 def frozen_sensitivities(
