@@ -115,6 +115,38 @@ def test_a_step_prepared_before_the_measurement_is_the_step_made_after_it(qps):
         np.testing.assert_allclose(prepared.lam_g, fresh.lam_g, rtol=1e-7, atol=1e-6)
 
 
+def test_the_stage_blocked_products_are_the_full_ones(qps):
+    """Condensing multiplies each group of inequality rows on its span of columns only, and
+    the Hessian as its diagonal and coupled block: the same matrices as the full products."""
+    sc, ocp, dense, _, plan = qps
+    w, _ = perturbed(sc, ocp, plan, np.random.default_rng(7))
+    g, A, grad = dense.linearise(w, ocp.parameters(w[ocp.layout.x_index(0)]))
+    q = dense.dense
+    assert q.condense(w, g, A, grad, dense.H_cost_dense, dense.regularization)
+    assert len(q.blocks) == ocp.N  # one group per stage
+    covered = np.zeros(A.shape, bool)
+    for _, rows, span in q.blocks:
+        covered[rows, span] = True
+    rows = q.ineq_rows
+    assert not np.any(A[rows][~covered[rows]] != 0.0)  # no row reaches outside its group's columns
+    A_I = A[q.ineq_rows]
+    H = dense.H_cost_dense + dense.regularization * np.eye(len(w))
+    np.testing.assert_allclose(q.G, A_I @ q.Z, rtol=1e-12, atol=1e-12 * np.abs(A).max())
+    np.testing.assert_allclose(q.Oe, A_I @ q.Ze, rtol=1e-12, atol=1e-12 * np.abs(A).max())
+    np.testing.assert_allclose(q.Hd, q.Z.T @ H @ q.Z, rtol=1e-10, atol=1e-10 * np.abs(q.Hd).max())
+
+
+def test_a_step_without_multipliers_is_the_same_step(qps):
+    """rti's feedback asks for no multipliers: the same step, none formed."""
+    sc, ocp, dense, _, plan = qps
+    w, x0 = perturbed(sc, ocp, plan, np.random.default_rng(8))
+    g, A, grad = dense.linearise(w, ocp.parameters(x0))
+    full, bare = dense.step(w, g, A, grad), dense.step(w, g, A, grad, multipliers=False)
+    assert full.ok and bare.ok and full.lam_g is not None
+    np.testing.assert_array_equal(bare.d, full.d)
+    assert bare.lam_g is None and bare.lam_x is None
+
+
 def test_an_infeasible_or_broken_dense_qp_fails_with_its_reason(qps):
     sc, ocp, dense, _, plan = qps
     p = ocp.parameters(plan[ocp.layout.x_index(0)])

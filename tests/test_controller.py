@@ -131,3 +131,18 @@ def test_among_admissible_stops_the_one_keeping_the_bounds_longest_is_chosen(ocp
     all_the_way = {0.5: (0.02, 0, 0.1, steps), 1.0: (0.05, 1, 0.1, steps), 2.0: (-0.01, 2, 0.2, 5)}
     monkeypatch.setattr(brake, "predict", predicted(all_the_way))
     assert brake.choose(X0).rate == 1.0
+
+
+def test_the_compiled_warm_start_is_the_virtual_machines(ocp):
+    """With a compiling back-end, the controller extends the shifted plan through the compiled
+    model sample (the stop interval's library): the same warm start as the OCP's F in the VM."""
+    backend = ScriptedBackend(ocp)
+    backend.options = {"compile": True, "wait_for_compiler": True}
+    ctrl = Controller(ocp, backend)
+    assert [fn.class_name() for fn in ctrl.compiled] == ["External"]
+    x = X0
+    ctrl.step(x)
+    plan = ctrl.plan.copy()
+    ctrl.step(x)
+    np.testing.assert_allclose(backend.guesses[1], ocp.shifted_guess(plan, x), rtol=0, atol=1e-12)
+    assert not np.array_equal(backend.guesses[1][-ocp.layout.nx :], plan[-ocp.layout.nx :])

@@ -164,8 +164,8 @@ def test_a_failed_dense_qp_is_reported_with_daqps_status(problem, monkeypatch):
     sqp = make_backend("sqp", ocp, {"qp": "daqp"})
     real_solve = sqp.gn.dense.solve
 
-    def cycling(*args):
-        d, lam_g, lam_x, _, _ = real_solve(*args)
+    def cycling(*args, **kwargs):
+        d, lam_g, lam_x, _, _ = real_solve(*args, **kwargs)
         return d, lam_g, lam_x, -2, "cycling"
 
     monkeypatch.setattr(sqp.gn.dense, "solve", cycling)

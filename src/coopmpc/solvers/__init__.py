@@ -44,7 +44,7 @@ class Solution:
     """
 
     w: np.ndarray
-    lam_g: np.ndarray
+    lam_g: np.ndarray | None  # None: the back-end formed none (rti's steps)
     success: bool
     status: str
     iterations: int

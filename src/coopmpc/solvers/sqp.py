@@ -209,9 +209,6 @@ class GaussNewtonQP:
             qp_solver = "daqp" if N * nu <= DENSE_QP_MAX_INPUTS else "hpipm"
         self.qp_solver = qp_solver
         self.x0_rows = slice(nx, 2 * nx)  # g = [gap_0, x_0 - x(t_i), ...]
-        self.dense = (
-            CondensedQP(ocp.layout, np.array(ocp.equality), self.x0_rows) if qp_solver == "daqp" else None
-        )
         self.eye = ca.DM.eye(ocp.layout.nw)
         self._version = self._cost_version = -1
         self.refresh()
@@ -219,6 +216,11 @@ class GaussNewtonQP:
         self.A_sparsity = A.sparsity()
         rows, cols = self.A_sparsity.get_triplet()
         self._A_rows, self._A_cols = np.array(rows, int), np.array(cols, int)
+        self.dense = (
+            CondensedQP(ocp.layout, np.array(ocp.equality), self.x0_rows, (self._A_rows, self._A_cols))
+            if qp_solver == "daqp"
+            else None
+        )
         qp_opts = {
             "N": N,
             "nx": [nx] * (N + 1),
@@ -360,11 +362,13 @@ class GaussNewtonQP:
         grad: np.ndarray,
         regularization: float | None = None,
         soft: bool = False,
+        multipliers: bool = True,
     ) -> QpStep:
         """QP step d from w (linearised as g, A, grad by :meth:`linearise`; the Hessian
         ``H_cost + regularization I``, default :attr:`regularization`); with ``soft`` the
         softened QP (the state rows relaxed by slacks, penalised by the OCP's weights; the
-        slacks in the result), which is always HPIPM's."""
+        slacks in the result), which is always HPIPM's. Without ``multipliers`` the condensed
+        QP does not form them (HPIPM's come anyway)."""
         ocp = self.ocp
         reg = self.regularization if regularization is None else regularization
         if not (np.all(np.isfinite(g)) and np.all(np.isfinite(grad))):
@@ -373,7 +377,9 @@ class GaussNewtonQP:
             if not self.dense.condense(w, g, A, grad, self.H_cost_dense, reg):
                 return QpStep.failed(w, len(g), self.dense.failure)
             e = -g[self.x0_rows]  # the rows x_0 - x(t_i): the measurement's offset
-            d, lam_g, lam_x, flag, status = self.dense.solve(w, e, self.lbg, self.ubg, ocp.lbw, ocp.ubw)
+            d, lam_g, lam_x, flag, status = self.dense.solve(
+                w, e, self.lbg, self.ubg, ocp.lbw, ocp.ubw, multipliers
+            )
             return QpStep(d, lam_g, lam_x, flag > 0 and bool(np.all(np.isfinite(d))), status)
         A = ca.DM(self.A_sparsity, A[self._A_rows, self._A_cols])  # HPIPM's form: the Jacobian's sparsity
         H = self.H if regularization is None else self.hessian(reg)
@@ -409,8 +415,8 @@ class QpStep:
     softened QP its slacks (None for the hard one)."""
 
     d: np.ndarray
-    lam_g: np.ndarray
-    lam_x: np.ndarray
+    lam_g: np.ndarray | None  # None: not formed (GaussNewtonQP.step(multipliers=False))
+    lam_x: np.ndarray | None
     ok: bool
     status: str
     slack: np.ndarray | None = None
@@ -705,7 +711,9 @@ class RtiBackend(_SqpBase):
                 g, A, grad = gn.linearise_step(w, p)
         # the QP with the measured state; the softened QP if the hard one fails
         g[gn.x0_rows] = w[ocp.layout.x_index(0)] - x0
-        qp = gn.step(w, g, A, grad)
+        # rti's steps form no multipliers: nothing reads them (its next step is linearised
+        # afresh, its rescue starts IPOPT without them), and in the feedback they cost time
+        qp = gn.step(w, g, A, grad, multipliers=False)
         self.last_feedback_time = time.perf_counter() - prep
         if not qp.ok and ocp.soft is not None:
             return self.softened(x0, w_guess, start, prep)
@@ -718,7 +726,7 @@ class RtiBackend(_SqpBase):
                 break
             # the first interval, which the plant runs next, is inadmissible on the model: correct
             g, A, grad = gn.linearise_step(w, p)
-            qp = gn.step(w, g, A, grad)
+            qp = gn.step(w, g, A, grad, multipliers=False)
             if not qp.ok and ocp.soft is not None:
                 return self.softened(x0, w_guess, start, prep)
             steps += 1
