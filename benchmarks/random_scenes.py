@@ -27,6 +27,10 @@ instance ``--set controller.check_midpoints=true``; the scenes drawn are the sam
 ``--against ROWS.json [...]`` compares with other studies of the same scenes (rows.json
 files, a later file's row of a scene replacing an earlier's, as re-runs do): only the
 summary; nothing is run when the rows come from ``--rows`` too, otherwise after the run.
+``--workers N`` runs the scenes as Dask tasks on a local cluster of N worker processes,
+``--scheduler ADDRESS`` on the workers of a running Dask scheduler (the ``campaign``
+extra): the scenes are drawn here, in order, and their rows printed and kept as they
+finish; without either they run one after the other in this process.
 """
 
 from __future__ import annotations
@@ -107,6 +111,62 @@ def classify(m) -> str:
     return "other"
 
 
+def run_scene(
+    sc: coopmpc.Scenario, base: dict, solver: str, duration: float | None, out: Path | None
+) -> dict:
+    """One scene's closed loop and its row (here or on a Dask worker); the row has ``signal``
+    when a Ctrl-C or SIGTERM stopped the run (simulate kept what it did)."""
+    wall = time.perf_counter()
+    try:
+        result = coopmpc.simulate(sc, solver=solver, duration=duration, out_dir=out)
+    except NoPathError as e:
+        return {**base, "outcome": "no path", "wall s": time.perf_counter() - wall, "why": str(e)}
+    if result.meta.get("signal"):
+        return {**base, "signal": result.meta["signal"]}
+    m = compute_metrics(result)
+    guide = result.meta.get("guide")
+    row = {
+        **base,
+        "outcome": classify(m),
+        "final err m": m.final_position_error,
+        "min clear m": min(m.min_clearance.values()) if m.min_clearance else float("nan"),
+        "violations": m.violation_points + m.u_bound_violations,
+        "fallbacks": m.fallbacks,
+        "softened": m.softened,
+        "median ms": 1e3 * m.solve_time_median,
+        "wall s": time.perf_counter() - wall,
+        "why": m.first_failure or "; ".join(m.notes),
+    }
+    if guide:
+        first = guide["references"][0]
+        row.update(
+            {
+                "plan s": first["plan_time"],
+                "optimise s": first["optimise_time"],
+                "optimised": first["optimised"],
+                "path m": first["path_length"],
+                "replans": len(guide["replans"]),
+                "replans taken": sum(bool(e.get("taken")) for e in guide["replans"]),
+            }
+        )
+    return row
+
+
+def print_row(row: dict) -> None:
+    """A scene's line."""
+    team, k = row["team"], row["scene"]
+    if row["outcome"] == "no path":
+        print(f"{team} {k:3d}  spheres {row['spheres']}  no path: {row['why']}", flush=True)
+        return
+    counts = f"viol {row['violations']:3d}  fallbacks {row['fallbacks']:3d}  softened {row['softened']:3d}"
+    print(
+        f"{team} {k:3d}  spheres {row['spheres']}  {row['distance']:5.1f} m  {row['outcome']:<14} "
+        f"err {row['final err m']:7.3f} m  clear {row['min clear m']:6.3f} m  {counts}  "
+        f"{row['why'][:160]}",
+        flush=True,
+    )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--team", nargs="+", default=list(TEAMS), choices=list(TEAMS))
@@ -135,6 +195,12 @@ def main() -> int:
     parser.add_argument(
         "--against", type=Path, nargs="+", help="rows.json of a study of the same scenes to compare with"
     )
+    parser.add_argument(
+        "--workers", type=int, help="run the scenes on a local Dask cluster of this many workers"
+    )
+    parser.add_argument(
+        "--scheduler", metavar="ADDRESS", help="run the scenes on a running Dask scheduler's workers"
+    )
     args = parser.parse_args()
     try:
         changes = key_value_pairs(args.set, "--set", "controller.check_midpoints=true")
@@ -145,15 +211,13 @@ def main() -> int:
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = _merged(args.rows) if args.rows else []
-    stopped = bool(args.rows)
+    tasks = []  # (scenario, row base, out folder) of every scene to run, drawn in order
     for team in args.team if not args.rows else []:
         rng = np.random.default_rng([args.seed, list(TEAMS).index(team)])
-        for k in range(args.scenes if not stopped else 0):
+        for k in range(args.scenes):
             sc = draw_scene(team, rng, k)
             if k < args.first or (args.only and k not in args.only):
                 continue
-            out = args.out / sc.name if args.out else None
-            wall = time.perf_counter()
             if args.guide:
                 sc = sc.with_changes({"controller.guide": {}})
             if changes:
@@ -166,58 +230,42 @@ def main() -> int:
                 "spheres": len(sc.obstacles),
                 "distance": float(np.linalg.norm(goal)),
             }
-            try:
-                result = coopmpc.simulate(sc, solver=args.solver, duration=args.duration, out_dir=out)
-            except NoPathError as e:
-                rows.append(
-                    {**base, "outcome": "no path", "wall s": time.perf_counter() - wall, "why": str(e)}
-                )
-                print(f"{team} {k:3d}  spheres {base['spheres']}  no path: {e}", flush=True)
-                if args.out:
-                    write_text_atomic(args.out / "rows.json", json.dumps(rows, indent=1))
-                continue
-            if result.meta.get("signal"):  # Ctrl-C or SIGTERM: simulate kept the run; stop the study
-                print(f"stopped by {result.meta['signal']} in scene {k}", file=sys.stderr)
-                stopped = True
+            tasks.append((sc, base, (args.out / sc.name).resolve() if args.out else None))
+
+    def keep(row: dict) -> None:
+        rows.append(row)
+        print_row(row)
+        if args.out:  # after every scene: a study cut short keeps its rows
+            ordered = sorted(rows, key=lambda r: (r["team"], r["scene"]))
+            write_text_atomic(args.out / "rows.json", json.dumps(ordered, indent=1))
+
+    if tasks and (args.workers or args.scheduler):
+        from dask.distributed import as_completed
+
+        from coopmpc.campaign import dask_client
+
+        client, cluster = dask_client(args.scheduler, args.workers)
+        try:
+            futures = [
+                client.submit(run_scene, sc, base, args.solver, args.duration, out, pure=False)
+                for sc, base, out in tasks
+            ]
+            for future in as_completed(futures):
+                keep(future.result())
+        except KeyboardInterrupt:
+            print(f"stopped: {len(rows)} of {len(tasks)} scenes kept", file=sys.stderr)
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    else:
+        for sc, base, out in tasks:
+            row = run_scene(sc, base, args.solver, args.duration, out)
+            if "signal" in row:  # Ctrl-C or SIGTERM: simulate kept the run; stop the study
+                print(f"stopped by {row['signal']} in scene {row['scene']}", file=sys.stderr)
                 break
-            m = compute_metrics(result)
-            guide = result.meta.get("guide")
-            row = {
-                **base,
-                "outcome": classify(m),
-                "final err m": m.final_position_error,
-                "min clear m": min(m.min_clearance.values()) if m.min_clearance else float("nan"),
-                "violations": m.violation_points + m.u_bound_violations,
-                "fallbacks": m.fallbacks,
-                "softened": m.softened,
-                "median ms": 1e3 * m.solve_time_median,
-                "wall s": time.perf_counter() - wall,
-                "why": m.first_failure or "; ".join(m.notes),
-            }
-            if guide:
-                first = guide["references"][0]
-                row.update(
-                    {
-                        "plan s": first["plan_time"],
-                        "optimise s": first["optimise_time"],
-                        "optimised": first["optimised"],
-                        "path m": first["path_length"],
-                        "replans": len(guide["replans"]),
-                        "replans taken": sum(bool(e.get("taken")) for e in guide["replans"]),
-                    }
-                )
-            rows.append(row)
-            counts = (
-                f"viol {row['violations']:3d}  fallbacks {row['fallbacks']:3d}  softened {row['softened']:3d}"
-            )
-            print(
-                f"{team} {k:3d}  spheres {row['spheres']}  {row['distance']:5.1f} m  {row['outcome']:<14} "
-                f"err {row['final err m']:7.3f} m  clear {row['min clear m']:6.3f} m  {counts}  "
-                f"{row['why'][:160]}",
-                flush=True,
-            )
-            if args.out:  # after every scene: a study cut short keeps its rows
-                write_text_atomic(args.out / "rows.json", json.dumps(rows, indent=1))
+            keep(row)
+    rows.sort(key=lambda r: (r["team"], r["scene"]))
     print()
     summary(rows, args.team, args.solver, args.guide or any("plan s" in r for r in rows))
     if args.against:

@@ -666,9 +666,10 @@ class _ProgressLine:
         self.stream.flush()
 
 
-def _client(scheduler: str | None, workers: int | None):
-    """A Dask client: of the scheduler at ``scheduler``, else of a new local cluster (one
-    single-threaded worker process per core, or ``workers``)."""
+def dask_client(scheduler: str | None, workers: int | None):
+    """A Dask client: of the scheduler at ``scheduler`` (its workers checked to import
+    coopmpc), else of a new local cluster (one single-threaded worker process per core, or
+    ``workers``). Returns ``(client, cluster)``, the cluster None for a scheduler's; close both."""
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
@@ -739,7 +740,7 @@ def run_campaign(
     client = cluster = None
     try:
         if pending:
-            client, cluster = _client(scheduler, workers)
+            client, cluster = dask_client(scheduler, workers)
             session["workers"] = len(client.scheduler_info()["workers"])
             session["scheduler"] = scheduler or "local"
             n = session["workers"]
