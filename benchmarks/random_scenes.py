@@ -29,8 +29,12 @@ files, a later file's row of a scene replacing an earlier's, as re-runs do): onl
 summary; nothing is run when the rows come from ``--rows`` too, otherwise after the run.
 ``--workers N`` runs the scenes as Dask tasks on a local cluster of N worker processes,
 ``--scheduler ADDRESS`` on the workers of a running Dask scheduler (the ``campaign``
-extra): the scenes are drawn here, in order, and their rows printed and kept as they
-finish; without either they run one after the other in this process.
+extra; ``--out`` then names a folder the workers write the runs into, on their machines):
+the scenes are drawn here, in order, and their rows printed and kept as they finish; a
+scene whose task fails is a row of its own (outcome "error", not counted as run), and
+Ctrl-C or SIGTERM stops the study with the rows finished so far. Without either the
+scenes run one after the other in this process. Every run waits for the compiler on a
+cache miss, so that no row depends on how fast the code was compiled.
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ from coopmpc.analysis import compute_metrics
 from coopmpc.cli import key_value_pairs
 from coopmpc.files import write_text_atomic
 from coopmpc.guide import NoPathError
+from coopmpc.interrupts import interruptible
 from coopmpc.scenario import ScenarioError
 
 TEAMS = {
@@ -118,7 +123,9 @@ def run_scene(
     when a Ctrl-C or SIGTERM stopped the run (simulate kept what it did)."""
     wall = time.perf_counter()
     try:
-        result = coopmpc.simulate(sc, solver=solver, duration=duration, out_dir=out)
+        result = coopmpc.simulate(
+            sc, solver=solver, duration=duration, out_dir=out, solver_options={"wait_for_compiler": True}
+        )
     except NoPathError as e:
         return {**base, "outcome": "no path", "wall s": time.perf_counter() - wall, "why": str(e)}
     if result.meta.get("signal"):
@@ -155,8 +162,8 @@ def run_scene(
 def print_row(row: dict) -> None:
     """A scene's line."""
     team, k = row["team"], row["scene"]
-    if row["outcome"] == "no path":
-        print(f"{team} {k:3d}  spheres {row['spheres']}  no path: {row['why']}", flush=True)
+    if row["outcome"] in ("no path", "error"):
+        print(f"{team} {k:3d}  spheres {row['spheres']}  {row['outcome']}: {row['why']}", flush=True)
         return
     counts = f"viol {row['violations']:3d}  fallbacks {row['fallbacks']:3d}  softened {row['softened']:3d}"
     print(
@@ -246,14 +253,25 @@ def main() -> int:
 
         client, cluster = dask_client(args.scheduler, args.workers)
         try:
-            futures = [
-                client.submit(run_scene, sc, base, args.solver, args.duration, out, pure=False)
-                for sc, base, out in tasks
-            ]
-            for future in as_completed(futures):
-                keep(future.result())
-        except KeyboardInterrupt:
-            print(f"stopped: {len(rows)} of {len(tasks)} scenes kept", file=sys.stderr)
+            with interruptible():  # SIGTERM as Ctrl-C: the rows so far kept, the cluster closed
+                futures = [
+                    client.submit(run_scene, sc, base, args.solver, args.duration, out, pure=False)
+                    for sc, base, out in tasks
+                ]
+                base_of = {f.key: base for f, (_, base, _) in zip(futures, tasks, strict=True)}
+                for future in as_completed(futures):
+                    try:
+                        row = future.result()
+                    except Exception as e:  # noqa: BLE001 - the scene's task failed: a row that says so
+                        why = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+                        row = {**base_of[future.key], "outcome": "error", "why": why}
+                    if "signal" not in row:  # a worker's own signal: the scene did not finish
+                        keep(row)
+        except KeyboardInterrupt as e:
+            print(
+                f"stopped by {getattr(e, 'name', 'SIGINT')}: {len(rows)} of {len(tasks)} scenes kept",
+                file=sys.stderr,
+            )
         finally:
             client.close()
             if cluster is not None:
@@ -278,7 +296,7 @@ def main() -> int:
             mine = [r for r in rows if r["team"] == team and r["scene"] in {o["scene"] for o in both}]
             print(f"\n{team}, the same {len(both)} scenes side by side:")
             for label, group in (("this study", mine), ("against", both)):
-                ran = [r for r in group if r["outcome"] != "no path"]
+                ran = [r for r in group if r["outcome"] not in ("no path", "error")]
                 reached = sum(r["outcome"] == "reached" for r in group)
                 print(f"  {label:<11} reached {reached}/{len(group)} ({len(ran)} run)")
             planned = {r["scene"] for r in mine if r["outcome"] != "no path"}
@@ -312,7 +330,7 @@ def summary(rows: list[dict], teams: list[str], solver: str, guided: bool) -> No
         kinds: dict[str, int] = {}
         for r in mine:
             kinds[r["outcome"]] = kinds.get(r["outcome"], 0) + 1
-        ran = [r for r in mine if r["outcome"] != "no path"]
+        ran = [r for r in mine if r["outcome"] not in ("no path", "error")]
         safe = sum(r["violations"] == 0 and r["min clear m"] >= 0 for r in ran)
         print(
             f"{team} ({solver}{', guide' if guided else ''}): "

@@ -257,9 +257,9 @@ class Controller:
         return guess, (self.lam if age == 1 else None), age
 
     def _model_step(self, x: np.ndarray, u: np.ndarray, theta: np.ndarray) -> np.ndarray:
-        """F(x, u, theta), the model's sample (through the compiled stop interval, whose rows at
-        the check points take the obstacles as they are now: their env formed once while they
-        stay the same arrays)."""
+        """F(x, u, theta), the model's sample, through the compiled stop interval (whose rows at
+        the check points, discarded here, take the obstacles' env as it is now, formed once
+        while they stay the same arrays)."""
         s = self.ocp.situation
         held = self._sample_envs
         if held is None or held[0] is not s.obstacle_center or held[1] is not s.obstacle_shape:

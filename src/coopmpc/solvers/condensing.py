@@ -217,8 +217,8 @@ class CondensedQP:
         model = self.model
         flag = model.update(f=self.f0 + self.Fe @ e, bupper=upper, blower=lower)
         if flag < 0:  # bounds that cross (DAQP checks them here)
-            nothing = np.zeros(len(w)), np.zeros(len(lbg)), np.zeros(len(w))
-            return *nothing, int(flag), _status(int(flag))
+            lam = (np.zeros(len(lbg)), np.zeros(len(w))) if multipliers else (None, None)
+            return np.zeros(len(w)), *lam, int(flag), _status(int(flag))
         du, _, flag, info = model.solve()
         du = np.asarray(du, float)
         d = self.Z @ du + self.z0 + self.Ze @ e
@@ -232,8 +232,8 @@ class CondensedQP:
         lam_x[uc] = lam[: self.nU]
         # stationarity on the states: L' lam_E = -(H d + grad + A_I' lam_I + lam_x)_x
         r = self._hessian_times(d) + self.grad + self.A.T @ lam_g  # lam_g: on the rows of I so far
-        # L' y = -r_x by LAPACK directly (L is row-major: its transpose is column-major L')
-        lam_E, _ = dtrtrs(self.L.T, r[self.x_cols], lower=0, trans=0, unitdiag=1)
+        # L' y = -r_x by LAPACK directly (L, taken by columns, is column-major: no copy)
+        lam_E, _ = dtrtrs(self.L, r[self.x_cols], lower=1, trans=1, unitdiag=1)
         lam_E = -lam_E
         lam_x[self.x_cols[: self.nx]] = lam_E[: self.nx]  # the x_0 rows as x_0's bounds
         lam_g[self.eq_rows[self.nx :]] = lam_E[self.nx :]
