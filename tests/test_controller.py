@@ -135,11 +135,11 @@ def test_among_admissible_stops_the_one_keeping_the_bounds_longest_is_chosen(ocp
 
 def test_the_compiled_warm_start_is_the_virtual_machines(ocp):
     """With a compiling back-end, the controller extends the shifted plan through the compiled
-    model sample (the stop interval's library): the same warm start as the OCP's F in the VM."""
+    model sample (the brake's stop interval): the same warm start as the OCP's F in the VM."""
     backend = ScriptedBackend(ocp)
     backend.options = {"compile": True, "wait_for_compiler": True}
     ctrl = Controller(ocp, backend)
-    assert [fn.class_name() for fn in ctrl.compiled] == ["External"]
+    assert [fn.class_name() for fn in ctrl.brake.compiled] == ["External"]
     x = X0
     ctrl.step(x)
     plan = ctrl.plan.copy()

@@ -253,9 +253,13 @@ class Brake:
         functions = [stop_interval(ocp), ocp.system.coupled_param]
         if bounded:
             functions.append(row_rates(ocp.state_set, ocp.system))
-            if compile:  # a stop is predicted at every sample: in CasADi's VM until it is built
-                functions = compile_functions(functions, wait_for_compiler)
-        self.compiled = tuple(functions) if bounded and compile else ()  # what it compiles
+        # what runs at every sample, compiled with the back-end's code (in CasADi's VM until it is
+        # built): the stop interval (the controller's warm start takes its next state), and the
+        # rest when a stop is predicted at every sample
+        hot = len(functions) if bounded else 1
+        if compile:
+            functions = compile_functions(functions[:hot], wait_for_compiler) + functions[hot:]
+        self.compiled = tuple(functions[:hot]) if compile else ()  # what it compiles
         self._interval_call, self._coupled, *rest = (NumpyCall(f) for f in functions)
         self._row_rates = rest[0] if rest else None
         #: the rows of the second order (all but the joint speeds), for the bounded law
@@ -361,6 +365,10 @@ class Brake:
             if not margin >= worst:  # also catches NaN
                 worst, row = margin, k
         return x_next, worst, row
+
+    def next_state(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """F(x, u): the model's state one sample on (the load as the situation has it)."""
+        return self._interval(x, u, 0.0)[0]
 
     def _steps(self, seconds: float | None = None) -> int:
         """The samples a predicted stop is followed for (``horizon``, or ``seconds``)."""

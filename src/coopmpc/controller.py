@@ -204,16 +204,6 @@ class Controller:
             compile=bool(options.get("compile")),
             wait_for_compiler=bool(options.get("wait_for_compiler")),
         )
-        # the warm start's new last state at every sample, F(x_N, u_{N-1}): the model's sample
-        # of the brake's stop_interval (one library with the margin's and the brake's),
-        # compiled with the back-end's code (in CasADi's VM it took 0.2 ms of paper-1's
-        # preparation and 2.2 ms of tiago-3-table's)
-        sample = stop_interval(ocp)
-        if options.get("compile"):
-            sample = compile_functions([sample], bool(options.get("wait_for_compiler")))[0]
-        self.compiled = (sample,) if options.get("compile") else ()  # what it compiles itself
-        self._sample = NumpyCall(sample)
-        self._sample_envs: tuple | None = None  # (centres, shapes, their envs) of _model_step
         self.estimator = estimator
         self.guide = guide
         self.plan: np.ndarray | None = None  # last applied plan's w
@@ -226,7 +216,7 @@ class Controller:
     def wait_for_compiler(self) -> None:
         """Wait for what the controller's own parts (the error margin, the brake, the load
         estimator) compile in the background; the back-end's are :func:`~coopmpc.solvers.prebuild`'s."""
-        parts = (self, self.margin, self.brake, self.estimator)
+        parts = (self.margin, self.brake, self.estimator)
         wait_for_compiler(f for part in parts if part is not None for f in part.compiled)
 
     def set_goal(self, pose: np.ndarray, q_des: np.ndarray | None = None) -> None:
@@ -253,20 +243,9 @@ class Controller:
         age = self.plan_age + 1
         guess = self.plan
         for _ in range(age):
-            guess = ocp.shifted_guess(guess, x0, self._model_step)
+            # the new last state through the brake's stop interval, compiled with the back-end
+            guess = ocp.shifted_guess(guess, x0, self.brake.next_state)
         return guess, (self.lam if age == 1 else None), age
-
-    def _model_step(self, x: np.ndarray, u: np.ndarray, theta: np.ndarray) -> np.ndarray:
-        """F(x, u, theta), the model's sample, through the compiled stop interval (whose rows at
-        the check points, discarded here, take the obstacles' env as it is now, formed once
-        while they stay the same arrays)."""
-        s = self.ocp.situation
-        held = self._sample_envs
-        if held is None or held[0] is not s.obstacle_center or held[1] is not s.obstacle_shape:
-            env = obstacle_env(s.obstacle_center, s.obstacle_shape)
-            held = (s.obstacle_center, s.obstacle_shape, np.tile(env[:, None], (1, self.ocp.config.checks)))
-            self._sample_envs = held
-        return self._sample(x, u, theta, held[2])[0]
 
     def prepare(self) -> None:
         """The next sample's preparation, which needs no measurement: the warm start (the last

@@ -1065,19 +1065,18 @@ class OptimalControlProblem:
         self,
         w: np.ndarray,
         x0: np.ndarray | None,
-        step: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
+        step: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
     ) -> np.ndarray:
         """Warm start: the previous plan shifted by one interval, the last input repeated; its
-        first state x0 (None: the plan's own prediction of it). ``step(x, u, theta)``: the
-        model's sample F(x, u, theta) that extends it (default :attr:`F` in CasADi's virtual
-        machine; a controller passes its compiled one)."""
+        first state x0 (None: the plan's own prediction of it). ``step(x, u)``: the model's
+        sample that extends it, with the situation's load (default :attr:`F` in CasADi's
+        virtual machine; a controller passes its brake's compiled one)."""
         X, U = self.layout.unpack(w)
         U = np.vstack([U[1:], U[-1:]])
-        theta = self.situation.theta
         if step is None:
-            x_end = np.array(self.F(X[-1], U[-1], theta)[0]).ravel()
+            x_end = np.array(self.F(X[-1], U[-1], self.situation.theta)[0]).ravel()
         else:
-            x_end = step(X[-1], U[-1], theta)
+            x_end = step(X[-1], U[-1])
         X = np.vstack([X[1:], x_end])
         if x0 is not None:
             X[0] = x0
