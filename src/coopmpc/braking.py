@@ -350,15 +350,8 @@ class Brake:
         """One sample from x with u on the model: the next state, and the smallest relative
         margin of any state constraint at its check points and its end, with its row."""
         ocp, cs = self.ocp, self.ocp.current_state_set
-        h, checks = ocp.h, ocp.config.checks
-        env = self._env(t)[0]
-        if self._obstacles[-1]:  # moving: each check point's own
-            envs = np.column_stack([self._env(t + (j + 1) / checks * h)[0] for j in range(checks)])
-        else:  # the same at every check point and every t
-            if self._static_envs is None or self._static_envs[0] is not env:
-                self._static_envs = (env, np.tile(env[:, None], (1, checks)))
-            envs = self._static_envs[1]
-        x_next, g = self._interval_call(x, u, ocp.situation.theta, envs)
+        checks = ocp.config.checks
+        x_next, g = self._interval_call(x, u, ocp.situation.theta, self._check_envs(t))
         margins, rows = _nearest(cs.margins(g.reshape(len(cs.lower), checks)))  # every check point at once
         worst, row = np.inf, 0
         for margin, k in zip(margins.tolist(), rows.tolist(), strict=True):
@@ -366,9 +359,20 @@ class Brake:
                 worst, row = margin, k
         return x_next, worst, row
 
+    def _check_envs(self, t: float) -> np.ndarray:
+        """The obstacles' env at a sample's check points from ``t`` seconds from now on, one
+        column each (the same array while none moves)."""
+        h, checks = self.ocp.h, self.ocp.config.checks
+        env = self._env(t)[0]
+        if self._obstacles[-1]:  # moving: each check point's own
+            return np.column_stack([self._env(t + (j + 1) / checks * h)[0] for j in range(checks)])
+        if self._static_envs is None or self._static_envs[0] is not env:
+            self._static_envs = (env, np.tile(env[:, None], (1, checks)))
+        return self._static_envs[1]
+
     def next_state(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """F(x, u): the model's state one sample on (the load as the situation has it)."""
-        return self._interval(x, u, 0.0)[0]
+        return self._interval_call(x, u, self.ocp.situation.theta, self._check_envs(0.0))[0]
 
     def _steps(self, seconds: float | None = None) -> int:
         """The samples a predicted stop is followed for (``horizon``, or ``seconds``)."""
