@@ -213,6 +213,28 @@ def test_interval_constraints_are_the_path_constraints_where_the_plant_goes(scen
     assert np.all(upper[np.isfinite(upper)] < np.tile(ocp.state_set.upper, substeps)[np.isfinite(upper)])
 
 
+@pytest.mark.parametrize(
+    "changes", [{}, {"controller.check_midpoints": True}, {"controller.input_set": "torque"}]
+)
+def test_the_transcriptions_first_interval_is_the_interval_check(scenario, changes):
+    """rti checks its first input with the transcription's own evaluations of stage 0: they are
+    interval_constraints' rows from (x_0, u_0), with the midpoints' and the torques' rows."""
+    ocp = Case(scenario.scenario.with_changes(changes)).ocp() if changes else scenario.ocp()
+    nlp = ocp.transcribe(ca.MX, first=True)[0]
+    first = ca.Function("first", [nlp["x"], nlp["p"]], [nlp.pop("first")])
+    reference = ocp.interval_constraints()
+    rng = np.random.default_rng(3)
+    x = moving_state(scenario)
+    for _ in range(3):
+        w = ocp.initial_guess(x) + 0.05 * rng.standard_normal(ocp.layout.nw)
+        x0, u0 = w[ocp.layout.x_index(0)], w[ocp.layout.u_index(0)]
+        p = ocp.parameters(x + 0.05 * rng.standard_normal(len(x)))  # not x_0: the rows are of w
+        expected = np.array(reference(x0, u0, p)).ravel()
+        np.testing.assert_allclose(np.array(first(w, p)).ravel(), expected, rtol=1e-12, atol=1e-12)
+    assert len(expected) == len(ocp.interval_bounds(0.0)[0])
+    assert set(nlp) == {"x", "p", "f", "g"}
+
+
 def test_minimal_coordinates_are_tangent_to_the_grasp_constraint(scenario):
     system = scenario.system
     x_des = scenario.x_des

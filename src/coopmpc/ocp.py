@@ -827,7 +827,11 @@ class OptimalControlProblem:
         return blocks
 
     def transcribe(
-        self, sym: type = ca.SX, layout: OcpLayout | None = None, sensitivities: Sensitivities = "exact"
+        self,
+        sym: type = ca.SX,
+        layout: OcpLayout | None = None,
+        sensitivities: Sensitivities = "exact",
+        first: bool = False,
     ) -> tuple[dict, np.ndarray, np.ndarray, list[bool], list[int]]:
         """The NLP with hard state constraints, with ``sym`` (SX: every function inlined; MX:
         calls to F and the constraints), its decision variables laid out by ``layout`` (default
@@ -840,7 +844,10 @@ class OptimalControlProblem:
         of the next node as predicted, and the barrier rows ``h(x_sub_j) - (1 - gamma_j) h(x_k)``
         (``gamma_j = 1 - (1 - gamma)^(j / checks)``). Returns
         ``(nlp, lbg, ubg, equality, ng_stage)`` with ``ng_stage[k] = len(c_k)`` (0 for k = N)
-        and the current bounds.
+        and the current bounds. With ``first`` the nlp has a further entry ``"first"``: the rows
+        of :meth:`interval_constraints` over the first interval from (x_0, u_0), formed from the
+        same evaluations as stage 0's rows (what a real-time step checks, at no further cost;
+        not for an NLP solver, which takes x, p, f and g only).
         """
         nx, N, cfg = self.system.nx, self.N, self.config
         if sym is ca.SX:
@@ -864,10 +871,22 @@ class OptimalControlProblem:
         g_fn = self.state_set.function
         checks = cfg.checks
         rows, ng_stage, J = [], [], 0
+        first_interval = None
         for k in range(N):
             x_next, x_sub = F(Xs[k], Us[k], theta)
             states = [x_sub[:, j] for j in range(checks - 1)] + [x_next]
             h_now = g_fn(Xs[k], P_.obstacle_env(p, k * self.h))[barrier] if barrier else None
+            # the state rows at each check point j, evaluated once (the node and the barrier rows
+            # take their entries from the same evaluation)
+            at_check = [
+                (self.midpoint_constraints if self._is_midpoint(j) else g_fn)(
+                    states[j - 1], P_.obstacle_env(p, (k + j / checks) * self.h)
+                )
+                for j in range(1, checks + 1)
+            ]
+            if k == 0 and first:  # interval_constraints' rows, from these evaluations
+                torque = [self.torque_set.function(Xs[0], Us[0])] if self.torque_set is not None else []
+                first_interval = ca.vertcat(*at_check, *torque)
             stage = []
             for block in self._stage_blocks(k):
                 if block.tag == "zero":
@@ -878,8 +897,7 @@ class OptimalControlProblem:
                     eN = x_next - x_ref[:, N]
                     expr = eN.T @ Pm @ eN
                 else:
-                    at = (states[block.j - 1], P_.obstacle_env(p, (k + block.j / checks) * self.h))
-                    g_j = self.midpoint_constraints(*at) if block.tag == "midpoint" else g_fn(*at)
+                    g_j = at_check[block.j - 1]
                     if block.tag == "midpoint":  # the speed rows alone
                         expr = g_j
                     elif block.tag == "node":
@@ -898,7 +916,10 @@ class OptimalControlProblem:
         g = ca.vertcat(*rows)
         eq = [b.tag == "zero" for k in range(N) for b in self._stage_blocks(k) for _ in b.names]
         lbg, ubg = self._bounds()
-        return {"x": W, "p": p_in, "f": J, "g": g}, lbg, ubg, eq, ng_stage
+        nlp = {"x": W, "p": p_in, "f": J, "g": g}
+        if first:
+            nlp["first"] = first_interval
+        return nlp, lbg, ubg, eq, ng_stage
 
     def soft_nlp(self, sym: type = ca.MX) -> dict:
         """The softened NLP, stage-wise in ``soft.layout``: the transcription of :meth:`transcribe`

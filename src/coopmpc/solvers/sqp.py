@@ -178,7 +178,8 @@ class GaussNewtonQP:
         self.ocp = ocp
         self.margin = options["first_interval_margin"]
         self.regularization = options["regularization"]
-        nlp, _, _, _, ng_stage = ocp.transcribe(ca.MX)
+        nlp, _, _, _, ng_stage = ocp.transcribe(ca.MX, first=True)
+        first = nlp.pop("first")
         w, p = nlp["x"], nlp["p"]
         functions = [_linearisation("coopmpc_lin", nlp)]
         if options.get("sensitivities", "exact") == "frozen":
@@ -187,13 +188,10 @@ class GaussNewtonQP:
             # inexact steps near its solution, and full inexact steps from a cold start diverge
             frozen = ocp.transcribe(ca.MX, sensitivities="frozen")[0]
             functions.append(_linearisation("coopmpc_lin_frozen", frozen))
-        # the residuals, and the path constraints of the first interval run from the measured
-        # state x(t_i) = p[:nx] with u_0 (what the plant meets next; rti checks them)
-        first = ocp.interval_constraints()
-        nx = ocp.system.nx
-        res = ca.Function(
-            "coopmpc_res", [w, p], [nlp["g"], nlp["f"], first(p[:nx], w[ocp.layout.u_index(0)], p)]
-        )
+        # the residuals, and the path constraints of the first interval run from x_0 with u_0:
+        # what the plant meets next, from the measured state once a step has made x_0 x(t_i)
+        # (rti checks them), formed from the evaluations of stage 0's rows
+        res = ca.Function("coopmpc_res", [w, p], [nlp["g"], nlp["f"], first])
         functions.append(res)
         if options["compile"]:
             functions = compile_functions(functions, options["wait_for_compiler"])
@@ -344,7 +342,7 @@ class GaussNewtonQP:
         return g, A, grad
 
     def residuals(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
-        """(g, J, the first interval's path constraints run from x(t_i)) at (w, p)."""
+        """(g, J, the first interval's path constraints run from (x_0, u_0)) at (w, p)."""
         g, J, first = self._res_np(w, p)
         return g, float(J[0]), first
 
