@@ -334,6 +334,45 @@ def test_prediction_error_margin_is_nil_for_a_perfect_model_and_learns_a_heavier
     assert margins["heavier"][speed].max() > 10 * margins["model"][speed].max()
 
 
+def test_the_margin_is_its_formula_over_a_full_window_prepared_or_not(paper1):
+    """Over more samples than its window, the margin is factor * (the window's largest errors
+    + the growth of the last) with e from its definition (clearances relative to 1 + h), and the
+    same whether its prediction was made before the measurement (``predict``) or at it."""
+    from coopmpc.constraints import COLLISION_KINDS, obstacle_env
+    from coopmpc.controller import PredictionErrorMargin
+    from coopmpc.simulation import Plant
+
+    ocp = paper1.ocp()
+    theta = ocp.situation.theta.copy()
+    theta[0] *= 1.3
+    plant = Plant(paper1.system, theta=theta)
+    window, factor = 3, 2.0
+    prepared, lazy = (PredictionErrorMargin(ocp, factor, window) for _ in range(2))
+    s = ocp.situation
+    env = obstacle_env(s.obstacle_center, s.obstacle_shape)
+    near = np.array([k in COLLISION_KINDS for k in ocp.state_set.kinds])
+    rng = np.random.default_rng(5)
+    x, errors = paper1.x0.copy(), []
+    for margin in (prepared, lazy):
+        margin.observe(x)  # the prior
+    for k in range(8):
+        u = ocp.u_hold + rng.uniform(-2.0, 2.0, len(ocp.u_hold))
+        for margin in (prepared, lazy):
+            margin.applied(x, u)
+        prepared.predict()
+        predicted = np.array(ocp.state_set(np.array(ocp.F(x, u, s.theta)[0]).ravel(), env)).ravel()
+        x = plant.step(x, u, 0.1 * k, 0.1)[1][-1]
+        g = np.array(ocp.state_set(x, env)).ravel()
+        e = np.abs(g - predicted)
+        e[near] /= 1 + np.maximum(g[near], 0)
+        errors.append(e)
+        growth = np.maximum(e - errors[-2], 0) if k else e
+        expected = factor * (np.max(errors[-window:], axis=0) + growth)
+        np.testing.assert_allclose(prepared.observe(x), expected, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(lazy.observe(x), expected, rtol=1e-9, atol=1e-12)
+    assert len(errors) > 2 * window
+
+
 def test_a_margin_larger_than_the_room_keeps_half_of_every_row(paper1):
     """However large the observed prediction error, the tightened bounds keep half of a
     two-sided row's interval and half of a one-sided row's bound size (then the slacks,

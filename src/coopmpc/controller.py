@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
 from coopmpc.braking import Brake, stop_interval
@@ -60,6 +61,32 @@ class StepInfo:
     feedback_time: float = float("nan")  # s, from the measurement to the input: the latency
 
 
+def prediction_error_margin(ocp: OptimalControlProblem) -> ca.Function:
+    """``(x, env, g_pred, e_max, e_last, factor) -> (e, margin)``: the state rows' prediction
+    error at the measured state x and the margin it asks for (:class:`PredictionErrorMargin`).
+
+    ``e = |g(x, env) - g_pred|``, a clearance row's relative to ``1 + max(h, 0)``, and
+    ``margin = factor * (max(e_max, e) + max(e - e_last, 0))`` with ``e_max`` the largest errors
+    of the window that stay in it and ``e_last`` the last sample's (zeros before the first)."""
+    g_fn = ocp.state_set.function
+    x, env = ca.SX.sym("x", g_fn.sparsity_in(0)), ca.SX.sym("env", g_fn.sparsity_in(1))
+    n = g_fn.size1_out(0)
+    g_pred, e_max, e_last = (ca.SX.sym(name, n) for name in ("g_pred", "e_max", "e_last"))
+    factor = ca.SX.sym("factor")
+    g = g_fn(x, env)
+    near = [k in COLLISION_KINDS for k in ocp.state_set.kinds]
+    scale = ca.vertcat(*[1 + ca.fmax(g[i], 0) if near[i] else ca.SX(1) for i in range(n)])
+    e = ca.fabs(g - g_pred) / scale
+    margin = factor * (ca.fmax(e_max, e) + ca.fmax(e - e_last, 0))
+    return ca.Function(
+        "prediction_error_margin",
+        [x, env, g_pred, e_max, e_last, factor],
+        [e, margin],
+        ["x", "env", "g_pred", "e_max", "e_last", "factor"],
+        ["e", "margin"],
+    )
+
+
 class PredictionErrorMargin:
     """Tightens the state constraints by the model's observed prediction error.
 
@@ -80,8 +107,14 @@ class PredictionErrorMargin:
     a guarantee: a mismatch that grows faster than the margin learns can still cross a
     bound (the slacks then keep the OCP solvable).
 
-    ``compile``: its two functions of every sample (the state rows, and the model's sample
-    with the rows at its end) compiled, as a compiling back-end's (CasADi's VM until built).
+    What needs no measurement (the prediction, the window's largest errors) is made by
+    :meth:`predict`, which a loop calls after applying the input (``Controller.prepare``);
+    :meth:`observe` makes it itself if it was not. The measurement's part is one call of
+    :func:`prediction_error_margin`.
+
+    ``compile``: its two functions of every sample (the margin at the measurement, and the
+    model's sample with the rows at its end) compiled, as a compiling back-end's (CasADi's VM
+    until built).
     """
 
     def __init__(
@@ -98,15 +131,17 @@ class PredictionErrorMargin:
         self.errors: np.ndarray | None = None  # the last ``window`` errors, a ring (window, rows)
         self.count = 0  # errors observed so far
         self.last: tuple[np.ndarray, np.ndarray] | None = None
-        self._predicted: tuple | None = None  # _prediction's, made after each input
-        self.clearance = np.array([k in COLLISION_KINDS for k in ocp.state_set.kinds], bool)
-        # g(x, env), and the sample F(x, u, theta) with g at its end (the brake's stop_interval,
-        # so one library): evaluated at every sample, compiled with the back-end's code
-        functions = [ocp.state_set.function, stop_interval(ocp)]
+        #: :meth:`predict`'s: (what it was made with, the obstacles' env, g predicted, e_max,
+        #: e_last, the count it was made at); None until the next input's prediction
+        self._predicted: tuple | None = None
+        # the margin at the measurement, and the sample F(x, u, theta) with g at its end (the
+        # brake's stop_interval, so one library): evaluated at every sample, compiled with the
+        # back-end's code
+        functions = [prediction_error_margin(ocp), stop_interval(ocp)] if factor else []
         if compile and factor:
             functions = compile_functions(functions, wait_for_compiler)
-        self.compiled = tuple(functions) if compile and factor else ()  # what it compiles
-        self._rows, self._interval = (NumpyCall(f) for f in functions)
+        self.compiled = tuple(functions) if compile else ()  # what it compiles
+        self._margin, self._interval = (NumpyCall(f) for f in functions) if factor else (None, None)
 
     def observe(self, x: np.ndarray) -> np.ndarray | None:
         """The margin for this sample, having measured x (None: no change)."""
@@ -117,45 +152,57 @@ class PredictionErrorMargin:
             cs = ocp.current_state_set
             return self.initial * bound_scale(cs.lower, cs.upper)
         s, cs = ocp.situation, ocp.current_state_set
-        held, env, g_pred = self._predicted
-        if any(
-            a is not b for a, b in zip(held, (s.theta, cs, s.obstacle_center, s.obstacle_shape), strict=True)
+        now = (s.theta, cs, s.obstacle_center, s.obstacle_shape)
+        held = self._predicted
+        if (
+            held is None
+            or held[5] != self.count
+            or any(a is not b for a, b in zip(held[0], now, strict=True))
         ):
-            _, env, g_pred = self._prediction()  # the load, the bounds or the obstacles changed since
-        g = self._rows(x, env)[0]
-        e = np.abs(g - g_pred)
-        e[self.clearance] /= 1.0 + np.maximum(g[self.clearance], 0.0)
+            self.predict()  # not prepared, or the load, the bounds or the obstacles changed since
+        _, env, g_pred, e_max, e_last, _ = self._predicted
+        e, margin = self._margin(x, env, g_pred, e_max, e_last, self.factor)
         if not np.all(np.isfinite(e)):
             return None
         if self.errors is None:
             self.errors = np.zeros((self.window, len(e)))
-        growth = np.maximum(e - self.errors[(self.count - 1) % self.window], 0.0) if self.count else e
         self.errors[self.count % self.window] = e
         self.count += 1
-        return self.factor * (self.errors[: min(self.count, self.window)].max(axis=0) + growth)
+        return margin
 
     def applied(self, x: np.ndarray, u: np.ndarray) -> None:
-        """The input decided at the measured state x (what the next prediction starts from);
-        the prediction is made now, after the input, not when the next measurement waits."""
+        """The input decided at the measured state x (what the next prediction starts from)."""
         self.last = (np.array(x, float), np.array(u, float))
-        if self.factor:
-            self._predicted = self._prediction()
+        self._predicted = None
 
-    def _prediction(self) -> tuple[tuple, np.ndarray, np.ndarray]:
-        """g(F(x_{i-1}, u_{i-1})) with the load, the bounds and the obstacles in force, and
-        what it was made with (those entries of the situation, the obstacles' env)."""
+    def predict(self) -> None:
+        """What the next :meth:`observe` compares with, made before the measurement: g at
+        F(x_{i-1}, u_{i-1}) with the load, the bounds and the obstacles in force, and the largest
+        errors of the window that stay in it (all but the oldest once the window is full)."""
+        if self.factor == 0 or self.last is None:
+            return
         ocp = self.ocp
         x_prev, u_prev = self.last
         s, cs = ocp.situation, ocp.current_state_set
         held = (s.theta, cs, s.obstacle_center, s.obstacle_shape)
         last = self._predicted
         if last is not None and all(a is b for a, b in zip(last[0][2:], held[2:], strict=True)):
-            env = last[1]  # the obstacles as at the last sample
+            env = last[1]  # the obstacles as at the last prediction
         else:
             env = obstacle_env(s.obstacle_center, s.obstacle_shape)
         checks = ocp.config.checks  # stop_interval's check points, an env column each
         g = self._interval(x_prev, u_prev, s.theta, np.tile(env[:, None], (1, checks)))[1]
-        return held, env, g.reshape(len(cs.lower), checks)[:, -1]
+        n, count, ring = len(cs.lower), self.count, self.errors
+        e_max = np.zeros(n)
+        if count:
+            # the errors that stay: all so far, or once the window is full all but the oldest,
+            # which the next takes the place of
+            oldest = count % self.window if count >= self.window else count
+            for kept in (ring[:oldest], ring[oldest + 1 : min(count, self.window)]):
+                if len(kept):
+                    np.maximum(e_max, kept.max(axis=0), out=e_max)
+        e_last = ring[(count - 1) % self.window] if count else np.zeros(n)
+        self._predicted = (held, env, g.reshape(n, checks)[:, -1], e_max, e_last, count)
 
 
 class Controller:
@@ -248,14 +295,16 @@ class Controller:
         return guess, (self.lam if age == 1 else None), age
 
     def prepare(self) -> None:
-        """The next sample's preparation, which needs no measurement: the warm start (the last
-        plan shifted one interval, its first state the plan's prediction) and, for a back-end
+        """The next sample's preparation, which needs no measurement: the error margin's
+        prediction, the warm start (the last plan shifted one interval, its first state the
+        plan's prediction) and, for a back-end
         with a preparation phase (``rti``: the linearisation there), that phase. A loop of your
         own calls it after applying the input; :meth:`step` then does only the feedback.
         Without it, :meth:`step` does both after the measurement, with the measured state as
         the first state of the warm start (what :func:`coopmpc.simulate` does: see
         docs/solvers.md for why)."""
         start = time.perf_counter()
+        self.margin.predict()
         self._prepared = self._warm_start(None)
         if self._prepared is not None:
             backend_prepare = getattr(self.backend, "prepare", None)
@@ -358,9 +407,9 @@ class Controller:
 
     def _applied(self, x: np.ndarray, info: StepInfo, start: float) -> None:
         """The input decided at the measured state x (what the next prediction starts from),
-        ``start`` the time the measurement came."""
-        info.feedback_time = time.perf_counter() - start
+        ``start`` the time the measurement came: the feedback time runs to here, the return."""
         self.margin.applied(x, info.u)
         if self.estimator is not None:
             self.estimator.applied(x, info.u)
             info.estimate, info.estimate_std = self.estimator.estimate, self.estimator.std
+        info.feedback_time = time.perf_counter() - start
