@@ -569,6 +569,7 @@ class OptimalControlProblem:
             self.state_set.rows_function(self._midpoint_rows) if config.midpoints else None
         )
         self._sources: dict[str, np.ndarray] | None = None  # _bound_sources (the structure)
+        self._unmargined: tuple | None = None  # _unmargined_bounds, for the situation in force
         self._tightened: dict[float, tuple] = {}  # _state_bounds: per backoff, for the bounds in force
         self.soft = SoftConstraints(self) if config.soft else None
         self.params = ParameterLayout(nx, nu, N, len(obstacle_names), self.soft.n if self.soft else 0)
@@ -933,36 +934,60 @@ class OptimalControlProblem:
         f = nlp["f"] + p[self.params["slack_weight"]] * ca.sum1(s)
         return {"x": W, "p": p, "f": f, "g": nlp["g"] + ca.mtimes(soft.E, p[self.params["slack_scale"]] * s)}
 
-    def _state_bounds(self, backoff: float) -> tuple[np.ndarray, np.ndarray]:
+    def _state_bounds(self, backoff: float, margin: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """The state constraints' bounds in the current limits, tightened by ``backoff`` (relative)
-        and by the situation's ``state_margin`` (absolute, capped by
+        and, with ``margin``, by the situation's ``state_margin`` (absolute, capped by
         :func:`~coopmpc.constraints.margin_cap`)."""
-        cs = self.current_state_set
-        held = self._tightened.get(backoff)
-        if held is None or held[0] is not cs:  # per bounds in force (they change rarely)
-            held = (cs, *cs.tightened(backoff), margin_cap(cs.lower, cs.upper))
-            self._tightened[backoff] = held
-        _, lo, hi, cap = held
-        margin = self.situation.state_margin
-        if margin is not None:
-            margin = np.minimum(np.maximum(margin, 0.0), cap)
-            return lo + margin, hi - margin
+        _, lo, hi, cap = self._tightening(backoff)
+        if margin and self.situation.state_margin is not None:
+            m = np.minimum(np.maximum(self.situation.state_margin, 0.0), cap)
+            return lo + m, hi - m
         return lo.copy(), hi.copy()
 
+    def _tightening(self, backoff: float) -> tuple:
+        """(the state set in force, its bounds tightened by ``backoff``, the margin's cap), made
+        once per bounds in force (they change rarely)."""
+        cs = self.current_state_set
+        held = self._tightened.get(backoff)
+        if held is None or held[0] is not cs:
+            held = (cs, *cs.tightened(backoff), margin_cap(cs.lower, cs.upper))
+            self._tightened[backoff] = held
+        return held
+
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """(lbg, ubg) of the transcription's rows for the current situation (vectorised over
-        :meth:`_bound_sources`: a margin changes them at every sample)."""
+        """(lbg, ubg) of the transcription's rows for the current situation: its bounds without
+        the state margin (:meth:`_unmargined_bounds`, made again only when something else
+        changes) with the margin's share moved onto the state rows (it changes at every sample)."""
+        if self._unmargined is None:
+            self._unmargined = self._unmargined_bounds()
+        lo, hi, lower_share = self._unmargined
+        lbg, ubg = lo.copy(), hi.copy()
+        margin = self.situation.state_margin
+        if margin is not None:
+            src = self._bound_sources()
+            cap = self._tightening(self.situation.limits.backoff)[3]
+            m = np.minimum(np.maximum(margin, 0.0), cap)[src["state_index"]]
+            rows = src["state_rows"]
+            lbg[rows] += lower_share * m
+            ubg[rows] -= m
+        return lbg, ubg
+
+    def _unmargined_bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(lbg, ubg) without the state margin (vectorised over :meth:`_bound_sources`), and the
+        share of a margin on each state row's lower bound (1, or a barrier row's gamma_j)."""
         s = self.situation
         src = self._bound_sources()
-        s_lo, s_hi = self._state_bounds(s.limits.backoff)
+        s_lo, s_hi = self._state_bounds(s.limits.backoff, margin=False)
         lo, hi = src["lower"].copy(), src["upper"].copy()
         rows, index = src["state_rows"], src["state_index"]
         lo[rows], hi[rows] = s_lo[index], s_hi[index]
         # the barrier rows over the fraction j / checks of the interval: gamma_j h(x_k) below
-        lo[src["barrier_rows"]] *= 1 - (1 - s.gamma) ** src["barrier_share"]
+        share = np.ones(len(lo))
+        share[src["barrier_rows"]] = 1 - (1 - s.gamma) ** src["barrier_share"]
+        lo[src["barrier_rows"]] *= share[src["barrier_rows"]]
         rows = src["torque_rows"]
         lo[rows], hi[rows] = self.torque_lower[src["torque_index"]], self.torque_upper[src["torque_index"]]
-        return lo, hi
+        return lo, hi, share[src["state_rows"]]
 
     def _bound_sources(self) -> dict[str, np.ndarray]:
         """Where each transcription row takes its bounds from (the structure, built once): the
@@ -1019,6 +1044,7 @@ class OptimalControlProblem:
                 limits, self.config.input_set
             )
             self.slack_scale = np.zeros(0) if self.soft is None else self.soft.scales(self.current_state_set)
+        self._unmargined = None  # the situation changed beyond its margin
         self.lbg, self.ubg = self._bounds()
         self.p_situation = self._all_situation_parameters()
         u_lo, u_hi = self.u_lower, self.u_upper
