@@ -198,3 +198,32 @@ def test_a_condensed_hessian_daqp_cannot_factorise_fails_the_step_not_the_run(qp
     g, A, grad = dense.linearise(plan, p)  # a new linearisation: set up anew
     step = dense.step(plan, g, A, grad)
     assert step.ok and dense.dense.model is not model
+
+
+@pytest.mark.parametrize("change", ["reference", "margin"])
+def test_a_change_between_preparation_and_feedback_is_in_the_step(qps, change):
+    """rti's feedback takes what changed after its preparation: a new reference to track (a
+    guide's, set at the measurement) and tighter bounds (the error margin's) give the step a
+    preparation made after the change gives."""
+    sc, ocp, _, _, plan = qps
+    rng = np.random.default_rng(11)
+    w, x0 = perturbed(sc, ocp, plan, rng)
+    steps = []
+    for prepared_first in (True, False):
+        rti = make_backend("rti", ocp, {"qp": "daqp"})
+        rti.initialised = True  # a warm loop: one step per sample
+        if prepared_first:
+            rti.prepare(w)
+        if change == "reference":
+            X = np.tile(ocp.x_des, (ocp.N + 1, 1))
+            X[:, 0] += 0.3  # the reference a metre-ish to the side
+            ocp.set_reference(X)
+        else:
+            ocp.set_parameters(state_margin=np.full(len(ocp.current_state_set.lower), 2e-2))
+        if not prepared_first:
+            rti.prepare(w)
+        steps.append(rti.feedback(x0).w)
+        ocp.set_reference(None)
+        ocp.set_parameters(state_margin=None)
+    assert np.abs(steps[0] - w).max() > 1e-6
+    np.testing.assert_allclose(steps[0], steps[1], rtol=0, atol=1e-9)

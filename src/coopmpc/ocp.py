@@ -574,7 +574,8 @@ class OptimalControlProblem:
         self.soft = SoftConstraints(self) if config.soft else None
         self.params = ParameterLayout(nx, nu, N, len(obstacle_names), self.soft.n if self.soft else 0)
         self.reference: tuple[np.ndarray, np.ndarray] | None = None  # see set_reference
-        self.version = 0
+        self.version = 0  # counts the changes of the situation (the margin's too)
+        self.parameter_version = 0  # counts the changes of p after x0 (the situation's or the reference's)
         self.cost_version = 0  # counts the changes of the cost's weights Q, R, P only
         self.set_situation(situation)
         self.nlp, _, _, self.equality, self.ng_stage = self.transcribe(ca.SX)
@@ -752,6 +753,7 @@ class OptimalControlProblem:
                 U = np.zeros_like(U)
             self.reference = (X, U)
         self.p_situation = self._all_situation_parameters()
+        self.parameter_version += 1
 
     def parameters(self, x0: np.ndarray) -> np.ndarray:
         """p for a measured state, in the current situation (everything but x0 kept from the last
@@ -1047,6 +1049,7 @@ class OptimalControlProblem:
         self._unmargined = None  # the situation changed beyond its margin
         self.lbg, self.ubg = self._bounds()
         self.p_situation = self._all_situation_parameters()
+        self.parameter_version += 1
         u_lo, u_hi = self.u_lower, self.u_upper
         lbw, ubw = np.full(self.layout.nw, -np.inf), np.full(self.layout.nw, np.inf)
         for k in range(self.N):

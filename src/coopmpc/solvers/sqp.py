@@ -671,7 +671,7 @@ class RtiBackend(_SqpBase):
             p = self.ocp.parameters(w[self.ocp.layout.x_index(0)])
             g, A, grad = self.gn.linearise_step(w, p)
             self.gn.prepare_step(w, g, A, grad)
-            self._prepared = (w, p, g, A, grad, self.ocp.version)
+            self._prepared = (w, p, g, A, grad, self.ocp.version, self.ocp.parameter_version)
         self._guess = w
         self.last_preparation_time = time.perf_counter() - start
 
@@ -679,8 +679,8 @@ class RtiBackend(_SqpBase):
         """The feedback phase, once the measurement x0 is known: the QP with it (the softened
         OCP if that is infeasible), the first-interval check and its corrections. Everything
         the measurement does not change was prepared by :meth:`prepare`; a situation changed
-        since (the goal, the load, the obstacles: the parameters other than x0, not the
-        bounds) is linearised anew here."""
+        since (the goal, the load, the obstacles, a guide's reference: the parameters other
+        than x0, not the bounds) is linearised anew here."""
         prep = time.perf_counter()  # the feedback's start
         start = prep - self.last_preparation_time  # the sample's, preparation included
         if self._guess is None:
@@ -697,16 +697,16 @@ class RtiBackend(_SqpBase):
             return sol
         gn, ocp, opt = self.gn, self.ocp, self.options
         nx = ocp.system.nx
-        w, p, g, A, grad, version = self._prepared
+        w, p, g, A, grad, version, p_version = self._prepared
         self._prepared = None
-        p = p.copy()
-        p[:nx] = x0
         if ocp.version != version:  # the situation changed since the preparation
             gn.refresh()  # the bounds in force now (an error margin changes them every sample)
-            p_now = ocp.parameters(x0)
-            if not np.array_equal(p_now, p):  # and the parameters, not the bounds alone
-                p = p_now
-                g, A, grad = gn.linearise_step(w, p)
+        if ocp.parameter_version != p_version:  # and its parameters (a guide's reference moves them)
+            p = ocp.parameters(x0)
+            g, A, grad = gn.linearise_step(w, p)
+        else:
+            p = p.copy()
+            p[:nx] = x0
         # the QP with the measured state; the softened QP if the hard one fails
         g[gn.x0_rows] = w[ocp.layout.x_index(0)] - x0
         # rti's steps form no multipliers: nothing reads them (its next step is linearised
