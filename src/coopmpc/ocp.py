@@ -568,6 +568,14 @@ class OptimalControlProblem:
         self.midpoint_constraints = (
             self.state_set.rows_function(self._midpoint_rows) if config.midpoints else None
         )
+        # the state rows of interval_constraints, check point after check point
+        every = np.arange(len(self.state_set.kinds))
+        self._interval_rows = np.concatenate(
+            [
+                np.array(self._midpoint_rows, int) if self._is_midpoint(j) else every
+                for j in range(1, config.checks + 1)
+            ]
+        )
         self._sources: dict[str, np.ndarray] | None = None  # _bound_sources (the structure)
         self._unmargined: tuple | None = None  # _unmargined_bounds, for the situation in force
         self._tightened: dict[float, tuple] = {}  # _state_bounds: per backoff, for the bounds in force
@@ -1088,13 +1096,10 @@ class OptimalControlProblem:
         """Bounds of :meth:`interval_constraints`: the state bounds tightened by ``margin``
         (as ``backoff``, plainly: collisions as h >= 0, no barrier), and the torques'."""
         lo, hi = self._state_bounds(margin)
-        mid = list(self._midpoint_rows)
-        points = [mid if self._is_midpoint(j) else slice(None) for j in range(1, self.config.checks + 1)]
-        lows, highs = [lo[rows] for rows in points], [hi[rows] for rows in points]
-        if self.torque_set is not None:
-            lows.append(self.torque_lower)
-            highs.append(self.torque_upper)
-        return np.concatenate(lows), np.concatenate(highs)
+        rows = self._interval_rows
+        if self.torque_set is None:
+            return lo[rows], hi[rows]
+        return np.concatenate([lo[rows], self.torque_lower]), np.concatenate([hi[rows], self.torque_upper])
 
     def terminal_input(self, x: np.ndarray) -> np.ndarray:
         """u_f: the LQR terminal controller u_des - K e (the holding wrench without a Riccati P), in U."""

@@ -232,6 +232,11 @@ class GaussNewtonQP:
             self.qp(
                 h=self.H, g=np.zeros(ocp.layout.nw), a=A, lba=self.lbg, uba=self.ubg, lbx=ocp.lbw, ubx=ocp.ubw
             )
+        state = np.zeros(len(self.lbg), bool)
+        if ocp.soft is not None:
+            state[ocp.soft.rows] = True
+        #: the rows of g: the softened state rows, and the others (gaps, initial state, torques)
+        self.state_rows, self.hard_rows = np.flatnonzero(state), np.flatnonzero(~state)
         self.not_x0 = np.ones(ocp.layout.nw, bool)  # the entries of w other than x_0
         self.not_x0[ocp.layout.x_index(0)] = False
         self.soft_qp = None
@@ -732,11 +737,8 @@ class RtiBackend(_SqpBase):
             elapsed = time.perf_counter() - start
             return Solution(w, qp.lam_g, False, f"QP failed: {qp.status}", steps, elapsed, np.nan)
         excess = _excess(g_new, gn.lbg, gn.ubg)
-        state = np.zeros(len(excess), bool)
-        if ocp.soft is not None:
-            state[ocp.soft.rows] = True
-        viol = float(np.max(excess[~state], initial=0.0))  # the gaps: the plan's own consistency
-        viol_state = float(np.max(excess[state], initial=0.0))
+        viol = float(np.max(excess[gn.hard_rows], initial=0.0))  # the gaps: the plan's own consistency
+        viol_state = float(np.max(excess[gn.state_rows], initial=0.0))
         status = f"rti step (violation {max(viol, viol_state):.1e})"
         if max(viol, viol_state) > opt["violation_tol"] and ocp.soft is not None:
             # the step left the model's constraints far behind: not a plan, solve the sample fully
