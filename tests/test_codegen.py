@@ -268,7 +268,8 @@ def test_a_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path: Path, damage:
 @needs_compiler
 def test_concurrent_processes_share_one_cache_entry(tmp_path: Path) -> None:
     """Two processes compiling the same function into one cache at the same time (parallel runs,
-    a campaign's workers): both load a working library, one entry results, its record matches."""
+    a campaign's workers): both load a working library, one entry results, its record matches,
+    and one process ran the compiler while the other waited for its library (a hit)."""
     cmd, env = _child_command(
         tmp_path,
         "r = compile_function_info(make_function(), cache_dir=sys.argv[1])\n"
@@ -282,6 +283,7 @@ def test_concurrent_processes_share_one_cache_entry(tmp_path: Path) -> None:
     outs = [p.communicate(timeout=120) for p in procs]
     assert all(p.returncode == 0 for p in procs), [o[1][-500:] for o in outs]
     assert all(o[0].split()[1] == "True" for o in outs)
+    assert sorted(o[0].split()[0] for o in outs) == ["compiled", "hit"]
     libraries = list(tmp_path.glob("g-*.so"))
     assert len(libraries) == 1 and not list(tmp_path.glob(".*tmp"))
     assert codegen._damage(libraries[0]) is None

@@ -20,6 +20,9 @@ How it works
    but never runs the compiler.
 3. On a miss the source is compiled with the system C compiler into a temporary file in the cache folder
    and moved into place with :func:`os.replace`, so a concurrent process never loads a half-written library.
+   Processes that miss the same library at once (a campaign's workers, parallel runs) take turns on a lock
+   file next to it: one compiles, the others wait and load its library (a ``"hit"``), instead of each
+   running the same compiler.
 4. The library is loaded with :func:`casadi.external`.
 
 Cache folder: ``cache_dir`` if given, else ``$COOPMPC_CACHE`` if set, else ``~/.cache/coopmpc``.  Entries
@@ -91,6 +94,11 @@ from typing import Literal
 
 import casadi as ca
 import numpy as np
+
+try:
+    import fcntl  # POSIX: processes sharing the cache take turns per library
+except ImportError:  # pragma: no cover - Windows: each compiles its own (the replace is atomic)
+    fcntl = None
 
 from coopmpc.files import PENDING, write_text_atomic
 
@@ -317,9 +325,42 @@ def _locate(
     return _Job(fn, source, command, digest, library)
 
 
-def _build(job: _Job) -> tuple[float, str | None]:
-    """Run the compiler of a job into its library: (seconds, None) or (seconds, the error).
-    Touches no CasADi object, so it can run in a thread of its own."""
+def _build(job: _Job) -> tuple[float, str | None, bool]:
+    """Run the compiler of a job into its library: (seconds, None or the error, whether the
+    compiler ran). Processes sharing the cache take turns per library (a lock file next to it,
+    released by the system if its holder dies): one that waited finds the library built by
+    the other and runs no compiler. Touches no CasADi object, so it can run in a thread."""
+    start = time.perf_counter()
+    folder = job.library.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with open(folder / f".{job.library.name}.lock", "a") as lock:
+            if fcntl is not None:
+                try:
+                    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    name = job.fn.name()
+                    _log(logging.INFO, "waiting", name, "%s: another process is compiling it, waiting", name)
+                    fcntl.flock(lock, fcntl.LOCK_EX)
+            if job.library.exists() and _damage(job.library) is None:  # built since this one looked
+                return time.perf_counter() - start, None, False
+            seconds, error = _run_compiler(job)
+            return seconds, error, True
+    except OSError as exc:
+        return time.perf_counter() - start, _unwritable(job, exc), True
+
+
+def _unwritable(job: _Job, exc: OSError) -> str:
+    """The error of a compile that could not write into the cache."""
+    return (
+        f"cannot compile CasADi function {job.fn.name()!r} with {job.command[0]!r} into "
+        f"{job.library.parent}: {exc}; install gcc, set CC to a working C compiler, or choose a writable "
+        "cache_dir / $COOPMPC_CACHE"
+    )
+
+
+def _run_compiler(job: _Job) -> tuple[float, str | None]:
+    """The compiler run of a job into its library: (seconds, None) or (seconds, the error)."""
     name, library, command = job.fn.name(), job.library, job.command
     folder = library.parent
     c_file = library.with_suffix(".c")
@@ -327,7 +368,6 @@ def _build(job: _Job) -> tuple[float, str | None]:
     PENDING.add(str(tmp_lib))
     start = time.perf_counter()
     try:
-        folder.mkdir(parents=True, exist_ok=True)
         write_text_atomic(c_file, job.source)  # kept next to the library for inspection and debugging
         megabytes = len(job.source) / 1e6
         _log(
@@ -353,18 +393,16 @@ def _build(job: _Job) -> tuple[float, str | None]:
         os.replace(tmp_lib, library)
         write_text_atomic(_record(library), f"{size} {checksum}\n")
     except OSError as exc:
-        return time.perf_counter() - start, (
-            f"cannot compile CasADi function {name!r} with {command[0]!r} into {folder}: {exc}; install gcc, "
-            "set CC to a working C compiler, or choose a writable cache_dir / $COOPMPC_CACHE"
-        )
+        return time.perf_counter() - start, _unwritable(job, exc)
     finally:
         tmp_lib.unlink(missing_ok=True)
         PENDING.discard(str(tmp_lib))
     return time.perf_counter() - start, None
 
 
-def _load(job: _Job, seconds: float, error: str | None) -> CompileResult:
-    """The compiled library of a built job, loaded (or the fallback with a warning)."""
+def _load(job: _Job, seconds: float, error: str | None, ran: bool = True) -> CompileResult:
+    """The compiled library of a built job, loaded (or the fallback with a warning); a hit if
+    another process compiled it while this one waited (``ran`` false)."""
     name = job.fn.name()
     if error is not None:
         _warn(error)
@@ -374,6 +412,9 @@ def _load(job: _Job, seconds: float, error: str | None) -> CompileResult:
     except RuntimeError as exc:
         _warn(f"cannot load compiled library {job.library} for CasADi function {name!r}: {exc}")
         return CompileResult(job.fn, "fallback", None, job.digest)
+    if not ran:
+        _log(logging.INFO, "hit", name, "%s: compiled by another process (waited %.1f s)", name, seconds)
+        return CompileResult(compiled, "hit", job.library, job.digest)
     _log(logging.INFO, "compiled", name, "compiled %s in %.1f s", name, seconds)
     return CompileResult(compiled, "compiled", job.library, job.digest, seconds)
 
@@ -397,7 +438,7 @@ class BackgroundCompile:
         self._job = job
         self.function: ca.Function = job.fn
         self.result: CompileResult | None = None
-        self._built: tuple[float, str | None] | None = None
+        self._built: tuple[float, str | None, bool] | None = None
         # not a daemon: a run that ends first still leaves the library in the cache for the next
         self._thread = threading.Thread(target=self._run, name=f"compile {job.fn.name()}")
         self._thread.start()
