@@ -134,6 +134,7 @@ class PredictionErrorMargin:
         #: :meth:`predict`'s: (what it was made with, the obstacles' env, g predicted, e_max,
         #: e_last, the count it was made at); None until the next input's prediction
         self._predicted: tuple | None = None
+        self._envs: tuple | None = None  # (the obstacles' centres and shapes, their env, tiled)
         # the margin at the measurement, and the sample F(x, u, theta) with g at its end (the
         # brake's stop_interval, so one library): evaluated at every sample, compiled with the
         # back-end's code
@@ -185,13 +186,15 @@ class PredictionErrorMargin:
         x_prev, u_prev = self.last
         s, cs = ocp.situation, ocp.current_state_set
         held = (s.theta, cs, s.obstacle_center, s.obstacle_shape)
-        last = self._predicted
-        if last is not None and all(a is b for a, b in zip(last[0][2:], held[2:], strict=True)):
-            env = last[1]  # the obstacles as at the last prediction
-        else:
+        envs = self._envs
+        if envs is None or envs[0] is not s.obstacle_center or envs[1] is not s.obstacle_shape:
+            # formed again only when the obstacles change: stop_interval's check points take an
+            # env column each
             env = obstacle_env(s.obstacle_center, s.obstacle_shape)
-        checks = ocp.config.checks  # stop_interval's check points, an env column each
-        g = self._interval(x_prev, u_prev, s.theta, np.tile(env[:, None], (1, checks)))[1]
+            tiled = np.tile(env[:, None], (1, ocp.config.checks))
+            envs = self._envs = (s.obstacle_center, s.obstacle_shape, env, tiled)
+        env, checks = envs[2], ocp.config.checks
+        g = self._interval(x_prev, u_prev, s.theta, envs[3])[1]
         n, count, ring = len(cs.lower), self.count, self.errors
         e_max = np.zeros(n)
         if count:
