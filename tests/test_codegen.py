@@ -13,6 +13,7 @@ All tests use tmp_path as the cache folder.
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import warnings
@@ -234,7 +235,7 @@ def _in_child(cache: Path, body: str) -> subprocess.CompletedProcess:
 
 
 @needs_compiler
-@pytest.mark.parametrize("damage", ["truncated", "flipped", "record missing"])
+@pytest.mark.parametrize("damage", ["truncated", "flipped", "record missing", "does not load"])
 def test_a_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path: Path, damage: str) -> None:
     """A library truncated to half (a full disk, a killed copy) used to kill every later run with
     SIGBUS when mapped; it is now checked before loading and rebuilt, with one warning."""
@@ -249,6 +250,10 @@ def test_a_damaged_cache_entry_is_rebuilt_with_a_warning(tmp_path: Path, damage:
         library.write_bytes(data[: len(data) // 2])
     elif damage == "flipped":
         library.write_bytes(data[:100] + bytes([data[100] ^ 0xFF]) + data[101:])
+    elif damage == "does not load":  # not a library, with a record that matches it
+        library.write_bytes(b"not a shared library" * 100)
+        size, checksum = codegen._checksum(library)
+        record.write_text(f"{size} {checksum}\n")
     else:
         record.unlink()
     out = _in_child(
@@ -287,6 +292,44 @@ def test_concurrent_processes_share_one_cache_entry(tmp_path: Path) -> None:
     libraries = list(tmp_path.glob("g-*.so"))
     assert len(libraries) == 1 and not list(tmp_path.glob(".*tmp"))
     assert codegen._damage(libraries[0]) is None
+
+
+@needs_compiler
+@pytest.mark.skipif(not hasattr(codegen, "fcntl") or codegen.fcntl is None, reason="no file locks")
+def test_a_process_waits_for_another_compiling_the_same_library(tmp_path: Path) -> None:
+    """While another process holds a library's lock (it is compiling it), a process missing the
+    same library waits, says so, and loads the library the other put in place: a hit, no
+    compiler run of its own."""
+    import fcntl
+
+    built = tmp_path / "elsewhere"
+    reference = compile_function_info(make_function(), cache_dir=built)
+    cache = tmp_path / "shared"
+    cache.mkdir()
+    library = cache / reference.library.name
+    with open(cache / f".{library.name}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # this process is "compiling" it
+        cmd, env = _child_command(
+            cache,
+            "import logging; logging.basicConfig(level=logging.INFO)\n"
+            "r = compile_function_info(make_function(), cache_dir=sys.argv[1])\n"
+            "same = np.allclose(np.array(r.function(X0, P0)[0]), np.array(make_function()(X0, P0)[0]))\n"
+            "print(r.status, same)\n",
+        )
+        child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        waiting = ""
+        while "waiting" not in waiting:  # its log line when it finds the lock held
+            line = child.stderr.readline()
+            assert line, "the child ended without waiting"
+            waiting += line
+        assert child.poll() is None
+        # the "compile" ends: the library and its record put in place, then the lock released
+        shutil.copy(reference.library, library)
+        shutil.copy(codegen._record(reference.library), codegen._record(library))
+    out, err = child.communicate(timeout=120)
+    assert child.returncode == 0, err[-1000:]
+    assert out.split() == ["hit", "True"]
+    assert "compiled by another process" in err and "compiling g" not in waiting + err
 
 
 @needs_compiler

@@ -212,18 +212,20 @@ def test_a_change_between_preparation_and_feedback_is_in_the_step(qps, change):
     for prepared_first in (True, False):
         rti = make_backend("rti", ocp, {"qp": "daqp"})
         rti.initialised = True  # a warm loop: one step per sample
-        if prepared_first:
-            rti.prepare(w)
-        if change == "reference":
-            X = np.tile(ocp.x_des, (ocp.N + 1, 1))
-            X[:, 0] += 0.3  # the reference a metre-ish to the side
-            ocp.set_reference(X)
-        else:
-            ocp.set_parameters(state_margin=np.full(len(ocp.current_state_set.lower), 2e-2))
-        if not prepared_first:
-            rti.prepare(w)
-        steps.append(rti.feedback(x0).w)
-        ocp.set_reference(None)
-        ocp.set_parameters(state_margin=None)
+        try:
+            if prepared_first:
+                rti.prepare(w)
+            if change == "reference":
+                X = np.tile(ocp.x_des, (ocp.N + 1, 1))
+                X[:, 0] += 0.3  # the reference 0.3 m to the side
+                ocp.set_reference(X)
+            else:
+                ocp.set_parameters(state_margin=np.full(len(ocp.current_state_set.lower), 2e-2))
+            if not prepared_first:
+                rti.prepare(w)
+            steps.append(rti.feedback(x0).w)
+        finally:  # the module's OCP as it was
+            ocp.set_reference(None)
+            ocp.set_parameters(state_margin=None)
     assert np.abs(steps[0] - w).max() > 1e-6
     np.testing.assert_allclose(steps[0], steps[1], rtol=0, atol=1e-9)

@@ -21,8 +21,8 @@ How it works
 3. On a miss the source is compiled with the system C compiler into a temporary file in the cache folder
    and moved into place with :func:`os.replace`, so a concurrent process never loads a half-written library.
    Processes that miss the same library at once (a campaign's workers, parallel runs) take turns on a lock
-   file next to it: one compiles, the others wait and load its library (a ``"hit"``), instead of each
-   running the same compiler.
+   file next to it (POSIX ``flock``; without it, as on Windows, each compiles): one compiles, the others
+   wait and load its library (a ``"hit"``), instead of each running the same compiler.
 4. The library is loaded with :func:`casadi.external`.
 
 Cache folder: ``cache_dir`` if given, else ``$COOPMPC_CACHE`` if set, else ``~/.cache/coopmpc``.  Entries
@@ -68,8 +68,9 @@ Status reporting
 ``"hit"``, a fresh ``"compiled"`` library or a ``"fallback"`` to the original function, with the library
 path, the hash and the compile time.  :func:`compile_function` is the same call returning only the function.
 There is no module-level state. Every compile is logged on the ``coopmpc.codegen`` logger
-(INFO: the function, the size of its C source and the compiler before, the time after; DEBUG: a
-cache hit); each record carries ``coopmpc_compile`` (the status) and ``coopmpc_function`` (the
+(INFO: the function, the size of its C source and the compiler before, the time after, and a wait
+for another process compiling it (``"waiting"``) with the hit it ends in; DEBUG: a cache hit);
+each record carries ``coopmpc_compile`` (the status) and ``coopmpc_function`` (the
 name), so a caller can count compiles (a campaign checks that its cases compiled nothing).
 """
 
@@ -87,7 +88,8 @@ import threading
 import time
 import uuid
 import warnings
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -267,6 +269,17 @@ class _Job:
     command: list[str]
     digest: str
     library: Path
+    seen: tuple[int, int] | None = None  # the unusable library found (inode, mtime), None: none
+
+
+def _identity(library: Path) -> tuple[int, int] | None:
+    """(inode, modification time) of a library file, None if there is none: a library put in
+    place by another process (os.replace) has a new one."""
+    try:
+        st = library.stat()
+    except FileNotFoundError:
+        return None
+    return st.st_ino, st.st_mtime_ns
 
 
 def _locate(
@@ -322,32 +335,58 @@ def _locate(
             "machine evaluates it instead. Set COOPMPC_COMPILE_MAX_MB to compile it anyway"
         )
         return CompileResult(fn, "fallback", None, digest)
-    return _Job(fn, source, command, digest, library)
+    return _Job(fn, source, command, digest, library, _identity(library))
 
 
 def _build(job: _Job) -> tuple[float, str | None, bool]:
     """Run the compiler of a job into its library: (seconds, None or the error, whether the
-    compiler ran). Processes sharing the cache take turns per library (a lock file next to it,
-    released by the system if its holder dies): one that waited finds the library built by
-    the other and runs no compiler. Touches no CasADi object, so it can run in a thread."""
+    compiler ran). Processes sharing the cache take turns per library (:func:`_turn`): one that
+    waited finds the library another built meanwhile and runs no compiler. Touches no CasADi
+    object, so it can run in a thread of its own."""
     start = time.perf_counter()
-    folder = job.library.parent
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with open(folder / f".{job.library.name}.lock", "a") as lock:
-            if fcntl is not None:
-                try:
-                    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                except BlockingIOError:
-                    name = job.fn.name()
-                    _log(logging.INFO, "waiting", name, "%s: another process is compiling it, waiting", name)
-                    fcntl.flock(lock, fcntl.LOCK_EX)
-            if job.library.exists() and _damage(job.library) is None:  # built since this one looked
-                return time.perf_counter() - start, None, False
+        job.library.parent.mkdir(parents=True, exist_ok=True)
+        with _turn(job):
+            now = _identity(job.library)
+            if now is not None and now != job.seen and _damage(job.library) is None:
+                return time.perf_counter() - start, None, False  # put in place since this one looked
             seconds, error = _run_compiler(job)
             return seconds, error, True
     except OSError as exc:
         return time.perf_counter() - start, _unwritable(job, exc), True
+
+
+#: how long a process waits for another compiling the same library before it compiles too
+LOCK_WAIT_SECONDS = 1800.0
+
+
+@contextmanager
+def _turn(job: _Job) -> Iterator[None]:
+    """This process's turn at compiling a library: an exclusive lock on a file next to it
+    (released by the system if its holder dies). Without one (no ``fcntl``, a file system
+    without locks, a holder waited for :data:`LOCK_WAIT_SECONDS`) the compile goes ahead
+    unlocked: the library is put in place atomically either way, only compiled twice."""
+    if fcntl is None:
+        yield
+        return
+    name = job.fn.name()
+    with open(job.library.parent / f".{job.library.name}.lock", "a") as lock:
+        deadline, logged = time.monotonic() + LOCK_WAIT_SECONDS, False
+        while True:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    _log(logging.WARNING, "waiting", name, "%s: waited too long for another compile", name)
+                    break
+                if not logged:
+                    _log(logging.INFO, "waiting", name, "%s: another process is compiling it, waiting", name)
+                    logged = True
+                time.sleep(0.2)
+            except OSError:  # a file system without locks
+                break
+        yield
 
 
 def _unwritable(job: _Job, exc: OSError) -> str:

@@ -58,7 +58,7 @@ class StepInfo:
     estimate_std: np.ndarray | None = None
     reference_time: float = float("nan")  # the guide's reference time tau tracked (NaN: no guide)
     prep_time: float = float("nan")  # s, the preparation before the measurement (NaN: none)
-    feedback_time: float = float("nan")  # s, from the measurement to the input: the latency
+    feedback_time: float = float("nan")  # s, from the measurement to step's return: the latency
 
 
 def prediction_error_margin(ocp: OptimalControlProblem) -> ca.Function:
@@ -204,7 +204,7 @@ class PredictionErrorMargin:
             for kept in (ring[:oldest], ring[oldest + 1 : min(count, self.window)]):
                 if len(kept):
                     np.maximum(e_max, kept.max(axis=0), out=e_max)
-        e_last = ring[(count - 1) % self.window] if count else np.zeros(n)
+        e_last = ring[(count - 1) % self.window].copy() if count else np.zeros(n)
         self._predicted = (held, env, g.reshape(n, checks)[:, -1], e_max, e_last, count)
 
 

@@ -970,7 +970,7 @@ class OptimalControlProblem:
         changes) with the margin's share moved onto the state rows (it changes at every sample)."""
         if self._unmargined is None:
             self._unmargined = self._unmargined_bounds()
-        lo, hi, lower_share = self._unmargined
+        lo, hi, state_lo, state_hi, share = self._unmargined
         lbg, ubg = lo.copy(), hi.copy()
         margin = self.situation.state_margin
         if margin is not None:
@@ -978,13 +978,14 @@ class OptimalControlProblem:
             cap = self._tightening(self.situation.limits.backoff)[3]
             m = np.minimum(np.maximum(margin, 0.0), cap)[src["state_index"]]
             rows = src["state_rows"]
-            lbg[rows] += lower_share * m
-            ubg[rows] -= m
+            lbg[rows] = (state_lo + m) * share
+            ubg[rows] = state_hi - m
         return lbg, ubg
 
-    def _unmargined_bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(lbg, ubg) without the state margin (vectorised over :meth:`_bound_sources`), and the
-        share of a margin on each state row's lower bound (1, or a barrier row's gamma_j)."""
+    def _unmargined_bounds(self) -> tuple[np.ndarray, ...]:
+        """(lbg, ubg) without the state margin (vectorised over :meth:`_bound_sources`), and on
+        the state rows their bounds before the barrier's share and that share (1, or a barrier
+        row's gamma_j), which a margin is added under."""
         s = self.situation
         src = self._bound_sources()
         s_lo, s_hi = self._state_bounds(s.limits.backoff, margin=False)
@@ -995,9 +996,10 @@ class OptimalControlProblem:
         share = np.ones(len(lo))
         share[src["barrier_rows"]] = 1 - (1 - s.gamma) ** src["barrier_share"]
         lo[src["barrier_rows"]] *= share[src["barrier_rows"]]
+        state = (s_lo[index], s_hi[index], share[rows])
         rows = src["torque_rows"]
         lo[rows], hi[rows] = self.torque_lower[src["torque_index"]], self.torque_upper[src["torque_index"]]
-        return lo, hi, share[src["state_rows"]]
+        return lo, hi, *state
 
     def _bound_sources(self) -> dict[str, np.ndarray]:
         """Where each transcription row takes its bounds from (the structure, built once): the
@@ -1056,8 +1058,10 @@ class OptimalControlProblem:
             self.slack_scale = np.zeros(0) if self.soft is None else self.soft.scales(self.current_state_set)
         self._unmargined = None  # the situation changed beyond its margin
         self.lbg, self.ubg = self._bounds()
-        self.p_situation = self._all_situation_parameters()
-        self.parameter_version += 1
+        p_situation = self._all_situation_parameters()
+        if not np.array_equal(p_situation, getattr(self, "p_situation", None)):
+            self.p_situation = p_situation
+            self.parameter_version += 1
         u_lo, u_hi = self.u_lower, self.u_upper
         lbw, ubw = np.full(self.layout.nw, -np.inf), np.full(self.layout.nw, np.inf)
         for k in range(self.N):

@@ -101,7 +101,6 @@ class CondensedQP:
         self.model: daqp.Model | None = None
         self._key: tuple | None = None  # the linearisation the workspace holds (kept alive)
         self._hessian: tuple | None = None  # (H, reg, :meth:`_hessian_parts`)
-        self._input_room: tuple | None = None  # (w, lbw, ubw, the inputs' room below and above)
         self._checked = False  # whether the equality rows' structure was checked
         self.failure = ""  # why the last condense failed
 
@@ -210,13 +209,9 @@ class CondensedQP:
         CasADi's signs and in HPIPM's form (the initial state's on x_0's bounds); without
         ``multipliers`` they are not formed (None: a step nobody asks them of, as ``rti``'s)."""
         uc, ineq = self.u_cols, self.ineq_rows
-        room = self._input_room
-        if room is None or room[0] is not w or room[1] is not lbw or room[2] is not ubw:
-            # the inputs' room from w: the same for every measurement of one linearisation
-            room = self._input_room = (w, lbw, ubw, lbw[uc] - w[uc], ubw[uc] - w[uc])
         o = self.o0 + self.Oe @ e
-        upper = np.concatenate([room[4], ubg[ineq] - o])
-        lower = np.concatenate([room[3], lbg[ineq] - o])
+        upper = np.concatenate([ubw[uc] - w[uc], ubg[ineq] - o])
+        lower = np.concatenate([lbw[uc] - w[uc], lbg[ineq] - o])
         np.clip(upper, -DAQP_INF, DAQP_INF, out=upper)
         np.clip(lower, -DAQP_INF, DAQP_INF, out=lower)
         model = self.model

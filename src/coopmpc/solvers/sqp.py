@@ -460,10 +460,8 @@ class _SqpBase:
         if not elastic:
             return mu * float(np.sum(excess))
         sc = self.ocp.soft
-        hard = np.ones(len(g), bool)
-        hard[sc.rows] = False
         rho = self.ocp.situation.slack_weight
-        return mu * float(np.sum(excess[hard])) + rho * float(
+        return mu * float(np.sum(excess[gn.hard_rows])) + rho * float(
             np.sum(sc.minimal(g, gn.lbg, gn.ubg, self.ocp.slack_scale))
         )
 
@@ -619,7 +617,8 @@ class RtiBackend(_SqpBase):
         self.last_feedback_time = float("nan")
         self.last_preparation_time = float("nan")
         self._guess: np.ndarray | None = None  # the warm start of the prepared sample
-        self._prepared: tuple | None = None  # (w, p, g, A, grad, the OCP's version) of its linearisation
+        #: (w, p, g, A, grad, the OCP's version and parameter_version) of its linearisation
+        self._prepared: tuple | None = None
         self._cold: np.ndarray | None = None  # the cold start's iterate where the time limit cut it
 
     def prebuild(self) -> Backend | None:
