@@ -62,8 +62,10 @@ class StepInfo:
 
 
 def prediction_error_margin(ocp: OptimalControlProblem) -> ca.Function:
-    """``(x, env, g_pred, e_max, e_last, factor) -> (e, margin)``: the state rows' prediction
-    error at the measured state x and the margin it asks for (:class:`PredictionErrorMargin`).
+    """``(x, env, prediction) -> (e, margin)``: the state rows' prediction error at the measured
+    state x and the margin it asks for (:class:`PredictionErrorMargin`), ``prediction`` being
+    ``[g_pred; e_max; e_last; factor]`` (one input: what :meth:`PredictionErrorMargin.predict`
+    made before the measurement).
 
     ``e = |g(x, env) - g_pred|``, a clearance row's relative to ``1 + max(h, 0)``, and
     ``margin = factor * (max(e_max, e) + max(e - e_last, 0))`` with ``e_max`` the largest errors
@@ -71,8 +73,8 @@ def prediction_error_margin(ocp: OptimalControlProblem) -> ca.Function:
     g_fn = ocp.state_set.function
     x, env = ca.SX.sym("x", g_fn.sparsity_in(0)), ca.SX.sym("env", g_fn.sparsity_in(1))
     n = g_fn.size1_out(0)
-    g_pred, e_max, e_last = (ca.SX.sym(name, n) for name in ("g_pred", "e_max", "e_last"))
-    factor = ca.SX.sym("factor")
+    prediction = ca.SX.sym("prediction", 3 * n + 1)
+    g_pred, e_max, e_last, factor = ca.vertsplit(prediction, [0, n, 2 * n, 3 * n, 3 * n + 1])
     g = g_fn(x, env)
     near = [k in COLLISION_KINDS for k in ocp.state_set.kinds]
     scale = ca.vertcat(*[1 + ca.fmax(g[i], 0) if near[i] else ca.SX(1) for i in range(n)])
@@ -80,9 +82,9 @@ def prediction_error_margin(ocp: OptimalControlProblem) -> ca.Function:
     margin = factor * (ca.fmax(e_max, e) + ca.fmax(e - e_last, 0))
     return ca.Function(
         "prediction_error_margin",
-        [x, env, g_pred, e_max, e_last, factor],
+        [x, env, prediction],
         [e, margin],
-        ["x", "env", "g_pred", "e_max", "e_last", "factor"],
+        ["x", "env", "prediction"],
         ["e", "margin"],
     )
 
@@ -131,8 +133,8 @@ class PredictionErrorMargin:
         self.errors: np.ndarray | None = None  # the last ``window`` errors, a ring (window, rows)
         self.count = 0  # errors observed so far
         self.last: tuple[np.ndarray, np.ndarray] | None = None
-        #: :meth:`predict`'s: (what it was made with, the obstacles' env, g predicted, e_max,
-        #: e_last, the count it was made at); None until the next input's prediction
+        #: :meth:`predict`'s: (what it was made with, the obstacles' env, [g predicted, e_max,
+        #: e_last, factor], the count it was made at); None until the next input's prediction
         self._predicted: tuple | None = None
         self._envs: tuple | None = None  # (the obstacles' centres and shapes, their env, tiled)
         # the margin at the measurement, and the sample F(x, u, theta) with g at its end (the
@@ -157,12 +159,12 @@ class PredictionErrorMargin:
         held = self._predicted
         if (
             held is None
-            or held[5] != self.count
+            or held[3] != self.count
             or any(a is not b for a, b in zip(held[0], now, strict=True))
         ):
             self.predict()  # not prepared, or the load, the bounds or the obstacles changed since
-        _, env, g_pred, e_max, e_last, _ = self._predicted
-        e, margin = self._margin(x, env, g_pred, e_max, e_last, self.factor)
+        _, env, prediction, _ = self._predicted
+        e, margin = self._margin(x, env, prediction)
         if not np.all(np.isfinite(e)):
             return None
         if self.errors is None:
@@ -204,8 +206,9 @@ class PredictionErrorMargin:
             for kept in (ring[:oldest], ring[oldest + 1 : min(count, self.window)]):
                 if len(kept):
                     np.maximum(e_max, kept.max(axis=0), out=e_max)
-        e_last = ring[(count - 1) % self.window].copy() if count else np.zeros(n)
-        self._predicted = (held, env, g.reshape(n, checks)[:, -1], e_max, e_last, count)
+        e_last = ring[(count - 1) % self.window] if count else np.zeros(n)
+        prediction = np.concatenate([g.reshape(n, checks)[:, -1], e_max, e_last, [self.factor]])
+        self._predicted = (held, env, prediction, count)
 
 
 class Controller:
@@ -358,7 +361,7 @@ class Controller:
         ocp = self.ocp
         margin = self.margin.observe(x)
         if margin is not None:
-            ocp.set_parameters(state_margin=margin)
+            ocp.set_state_margin(margin)
         if self.estimator is not None:
             ocp.set_parameters(theta=self.estimator.observe(x))
         tau = None if self.guide is None else self.guide.update(x)

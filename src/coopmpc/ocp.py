@@ -735,6 +735,14 @@ class OptimalControlProblem:
         }
         self.set_situation(replace(s, limits=s.limits.changed(**limit_keys), **values))
 
+    def set_state_margin(self, margin: np.ndarray | None) -> None:
+        """The situation's ``state_margin`` alone (what :meth:`set_parameters` sets by that
+        name), by the short way a margin changed at every sample takes: the state rows'
+        bounds move, nothing else."""
+        self.set_situation(
+            replace(self.situation, state_margin=None if margin is None else np.asarray(margin, float))
+        )
+
     def set_reference(self, X: np.ndarray | None, U: np.ndarray | None = None) -> None:
         """Track a reference over the horizon: the states X (N+1, nx) at the nodes and the inputs
         U (N, nu) on the intervals (default: the goal's holding wrench); None regulates to the
