@@ -978,22 +978,18 @@ class OptimalControlProblem:
         changes) with the margin's share moved onto the state rows (it changes at every sample)."""
         if self._unmargined is None:
             self._unmargined = self._unmargined_bounds()
-        lo, hi, state_lo, state_hi, share = self._unmargined
+        lo, hi, share = self._unmargined
         lbg, ubg = lo.copy(), hi.copy()
-        margin = self.situation.state_margin
-        if margin is not None:
+        if self.situation.state_margin is not None:
             src = self._bound_sources()
-            cap = self._tightening(self.situation.limits.backoff)[3]
-            m = np.minimum(np.maximum(margin, 0.0), cap)[src["state_index"]]
-            rows = src["state_rows"]
-            lbg[rows] = (state_lo + m) * share
-            ubg[rows] = state_hi - m
+            s_lo, s_hi = self._state_bounds(self.situation.limits.backoff)
+            rows, index = src["state_rows"], src["state_index"]
+            lbg[rows], ubg[rows] = s_lo[index] * share, s_hi[index]
         return lbg, ubg
 
     def _unmargined_bounds(self) -> tuple[np.ndarray, ...]:
-        """(lbg, ubg) without the state margin (vectorised over :meth:`_bound_sources`), and on
-        the state rows their bounds before the barrier's share and that share (1, or a barrier
-        row's gamma_j), which a margin is added under."""
+        """(lbg, ubg) without the state margin (vectorised over :meth:`_bound_sources`), and the
+        share of each state row's lower bound it keeps (1, or a barrier row's gamma_j)."""
         s = self.situation
         src = self._bound_sources()
         s_lo, s_hi = self._state_bounds(s.limits.backoff, margin=False)
@@ -1004,10 +1000,10 @@ class OptimalControlProblem:
         share = np.ones(len(lo))
         share[src["barrier_rows"]] = 1 - (1 - s.gamma) ** src["barrier_share"]
         lo[src["barrier_rows"]] *= share[src["barrier_rows"]]
-        state = (s_lo[index], s_hi[index], share[rows])
+        state_share = share[rows]
         rows = src["torque_rows"]
         lo[rows], hi[rows] = self.torque_lower[src["torque_index"]], self.torque_upper[src["torque_index"]]
-        return lo, hi, *state
+        return lo, hi, state_share
 
     def _bound_sources(self) -> dict[str, np.ndarray]:
         """Where each transcription row takes its bounds from (the structure, built once): the
