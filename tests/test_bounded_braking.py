@@ -4,6 +4,7 @@ QP, and stops that keep the bounds where the plain law's cross them."""
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -149,3 +150,21 @@ def test_compiled_stops_are_the_virtual_machines(paper1):
         a, b = compiled.predict(x, rate), vm.predict(x, rate)
         np.testing.assert_allclose(a.states, b.states, rtol=0, atol=1e-12)
         assert a.worst == pytest.approx(b.worst, abs=1e-12) and a.row == b.row
+
+
+@pytest.mark.parametrize("bounded", [False, True])
+def test_a_stop_that_overflows_ends_inadmissible_without_warnings(paper1, bounded):
+    """A state so fast that the braking law's products overflow (what a state next to a
+    singularity gives): the stop ends at the first state that is not finite, its margin
+    counts as crossed, and NumPy does not warn about what the stop already reports."""
+    ocp = paper1.ocp()
+    m = ocp.system.m
+    brake = Brake(ocp, bounded=bounded)
+    x = paper1.x0.copy()
+    x[m : 2 * m] = [1e200, -1e200, 0.0, 1e200]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        stop = brake.predict(x, 1.0)
+    assert not stop.worst >= 0
+    assert not np.all(np.isfinite(stop.states[-1]))
+    assert len(stop.states) < brake._steps() + 1

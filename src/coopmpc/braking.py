@@ -393,19 +393,23 @@ class Brake:
         ocp = self.ocp
         worst, row, first, inside = np.inf, 0, np.nan, steps
         states, applied = [np.asarray(x, float)], []
-        for step in range(steps):
-            u = inputs(x, t=t0 + step * ocp.h) if callable(inputs) else np.asarray(inputs[step], float)
-            x, margin, k = self._interval(x, u, t0 + step * ocp.h)
-            states.append(x)
-            applied.append(u)
-            if step == 0:
-                first = margin
-            if not margin >= worst:  # also catches NaN
-                worst, row = margin, k
-            if not margin >= 0 and inside == steps:
-                inside = step
-            if until_rest and (not np.all(np.isfinite(x)) or self._at_rest(x)):
-                break
+        # a law may overflow near a singularity: the state then is not finite, which ends the
+        # stop (until_rest) or makes its margin NaN (never admissible), so NumPy's warnings
+        # would only repeat that
+        with np.errstate(over="ignore", invalid="ignore"):
+            for step in range(steps):
+                u = inputs(x, t=t0 + step * ocp.h) if callable(inputs) else np.asarray(inputs[step], float)
+                x, margin, k = self._interval(x, u, t0 + step * ocp.h)
+                states.append(x)
+                applied.append(u)
+                if step == 0:
+                    first = margin
+                if not margin >= worst:  # also catches NaN
+                    worst, row = margin, k
+                if not margin >= 0 and inside == steps:
+                    inside = step
+                if until_rest and (not np.all(np.isfinite(x)) or self._at_rest(x)):
+                    break
         return Followed(np.array(states), np.array(applied), worst, row, first, inside)
 
     def planned_stop(self, x: np.ndarray, stop: Followed, rate: float) -> Braking | None:
