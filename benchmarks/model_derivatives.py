@@ -7,15 +7,16 @@ those Jacobians, compiled the way the OCP's are, side by side per team:
 
 - ``new``, what the OCP uses: f's Jacobian in the implicit form
   (:func:`coopmpc.system.dynamics_jacobian`: the object's acceleration differentiated through
-  the residual of the closed chain's Newton-Euler equations, ``df2/dz = -M~^-1 d residual/dz``),
-  and g's Jacobian block by block over its kinds of rows
-  (:func:`coopmpc.constraints.row_block_jacobian`);
+  the residual of the closed chain's Newton-Euler equations, ``df2/dz = -M~^-1 d residual/dz``,
+  from one :func:`coopmpc.system.closed_chain_jacobian` per kind of agent), and g's Jacobian
+  block by block over its kinds of rows (:func:`coopmpc.constraints.row_block_jacobian`);
 - ``direct``: CasADi's AD of f's and g's own expressions (f through ``solve(M~, ...)``, the mass
   matrices and the Christoffel terms), what the OCP used before.
 
-Prints one table: the operations of f's and g's Jacobians, the compile time of the interval's
-Jacobian d[F; g(substeps)]/d(x, u) (0 when it came from the cache), and the median time of one
-evaluation of it (compiled; the two forms' calls interleaved), with the ratio direct / new.
+Prints one table: the operations of f's and g's Jacobians (with those of the functions they
+call), the compile time of the interval's Jacobian d[F; g(substeps)]/d(x, u) (0 when it came
+from the cache), and the median time of one evaluation of it (compiled; the two forms' calls
+interleaved), with the ratio direct / new.
 Both forms are checked to agree (relative 1e-9) before they are timed.
 """
 
@@ -47,6 +48,15 @@ def interval_jacobian(
     states = [x_sub[:, j] for j in range(substeps - 1)] + [x_next]
     out = ca.vertcat(x_next, *[g(s, env) for s in states])
     return ca.Function("interval_jacobian", [x, u, theta], [ca.jacobian(out, ca.vertcat(x, u))])
+
+
+def operations(fn: ca.Function) -> int:
+    """Elementary operations of one evaluation of fn: an SX function's instructions; an MX
+    function's nodes, each call counted with the operations of the function it calls."""
+    if fn.is_a("SXFunction"):
+        return fn.n_instructions()
+    nodes = (fn.instruction_MX(k) for k in range(fn.n_instructions()))
+    return sum(operations(node.which_function()) if node.is_call() else 1 for node in nodes)
 
 
 def median_times(functions: dict[str, ca.Function], args: list[np.ndarray], repeats: int) -> dict[str, float]:
@@ -87,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
             info = compile_function_info(jac)
             compiled[name] = info.function
             values[name] = np.array(info.function(*point))
-            row[name] = [f_form.jacobian().n_instructions(), g_form.jacobian().n_instructions()]
+            row[name] = [operations(f_form.jacobian()), operations(g_form.jacobian())]
             row[name].append(info.compile_seconds)
         scale = np.abs(values["direct"]).max()
         if np.abs(values["new"] - values["direct"]).max() > 1e-9 * scale:

@@ -21,6 +21,7 @@ from helpers import (
     L2,
     PI,
     SHOULDER,
+    Case,
     assert_f_jacobian_matches_finite_differences,
     assert_skew,
     assert_spd,
@@ -455,3 +456,29 @@ def test_an_offset_load_keeps_the_energy_balance(scenario, rng):
     np.testing.assert_allclose(
         np.array(sy.f_param(x0, us, sy.theta_nominal)), np.array(sy.f(x0, us)), rtol=1e-12, atol=1e-12
     )
+
+
+def test_agents_of_one_kind_share_their_derivatives_and_others_do_not(rng):
+    """paper-2 with agent2's base 40 % heavier: agents 1 and 3 (one robot, two grasps) share
+    one closed-chain function, agent2 has its own, and f's Jacobian calls them once per agent.
+    f's Jacobian matches central differences of f, and f keeps the energy balance, whose
+    inertias are each agent's own (a shared function that lost the heavier base fails it)."""
+    from coopmpc.scenario import builtin_text, parse_scenario, parse_yaml, set_field
+
+    data = parse_yaml(builtin_text("paper-2"), "paper-2")
+    set_field(data, "agents.1.base", dict(data["agents"][1]["base"], mass=7.0))
+    mixed = Case(parse_scenario(data))
+    system = mixed.system
+    kinds = [id(terms) for terms in system._chain_terms]
+    assert kinds[0] == kinds[2] and kinds[1] != kinds[0]
+    jac = system.f_param.jacobian()
+    nodes = (jac.instruction_MX(k) for k in range(jac.n_instructions()))
+    called = [n.which_function() for n in nodes if n.is_call()]
+    called = [fn for fn in called if fn.name() == "closed_chain_jacobian"]
+    assert len(called) == 3 and len({fn.serialize() for fn in called}) == 2
+    power = Derived(system).power
+    for x in states(mixed, rng, 3):
+        u = rng.uniform(-10, 10, system.nu)
+        assert_f_jacobian_matches_finite_differences(system, x, u, np.array(system.theta_nominal))
+        dE, work = (float(v) for v in power(x, u))
+        assert dE == pytest.approx(work, abs=1e-8)

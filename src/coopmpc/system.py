@@ -120,17 +120,83 @@ def grasp_error(p_E: ca.SX, R_E: ca.SX, p_O: ca.SX, R_O: ca.SX, grasp: Grasp) ->
     )
 
 
-def dynamics_jacobian(f1: ca.SX, f3: ca.SX, M: ca.SX, residual: ca.SX, z: ca.SX) -> ca.SX:
-    """d[f1; f2; f3]/dz of eq. (main_system), with f2 the object acceleration ``a`` that solves
-    the closed chain's equations of motion ``residual(z, a) = M a + b(z) = 0``.
+def grasp_offset(grasp: Grasp) -> np.ndarray:
+    """d_i = R^O_{E_i}^T p^O_{E_i}: the grasp seen from the end-effector, p_O - p_{E_i} = -R_{E_i} d_i."""
+    return grasp.rotation.T @ np.array(grasp.xyz, float)
+
+
+def closed_chain_terms(agent: Agent, S: np.ndarray) -> ca.Function:
+    """One agent's part of the closed chain, a function of its joints q, the object's velocity
+    v_O and acceleration a, its input u and its grasp offset d (:func:`grasp_offset`).
+
+    Outputs: ``qdot = H v_O`` (f_3, ``H = J^W J_O``), ``H``, its share ``H^T B H`` of the
+    coupled inertia, and its share of the chain's equations of motion
+    ``r = H^T tau(q, qdot, H a + H_dot v_O) - J_O^T u`` (Newton-Euler, with
+    ``qddot = H a + H_dot v_O``; since G^T M_bar G = sum H_i^T B_i H_i etc., f_2 needs no
+    task-space inverses). The grasp is an input, so agents of one kind share one function.
+    """
+    nq, m = agent.chain.nq, S.shape[0]
+    S = ca.DM(S)
+    q, v, a, u, d = (ca.SX.sym(n, k) for n, k in (("q", nq), ("v_O", m), ("a", m), ("u", m), ("grasp", 3)))
+    fr = forward_kinematics(agent.chain, q)["ee"]
+    J = S @ geometric_jacobian(fr, fr.p, nq)
+    B = joint_space_dynamics(agent.chain, q, ca.SX.sym("qdot", nq))[0]
+    J_O = S @ object_to_agent_jacobian(-fr.R @ d) @ S.T
+    H = resolved_rates(J, J_O, agent.resolution_weight(B))
+    qdot = H @ v
+    qddot = H @ a + ca.jtimes(qdot, q, qdot)
+    r = H.T @ inverse_dynamics(agent.chain, q, qdot, qddot) - J_O.T @ u
+    return ca.Function(
+        "closed_chain",
+        [q, v, a, u, d],
+        [qdot, H, H.T @ B @ H, r],
+        ["q", "v_O", "a", "u", "grasp"],
+        ["qdot", "H", "M", "r"],
+    )
+
+
+def closed_chain_jacobian(terms: ca.Function) -> ca.Function:
+    """The derivatives of one agent's :func:`closed_chain_terms` that f's Jacobian is made of:
+    ``(H^T B H, H = d qdot/d v_O, d qdot/dq, dr/dq, dr/dv_O, dr/du)`` at a given ``a``.
+
+    Of two orders of CasADi's AD, the one with fewer operations: qdot and r differentiated
+    together, or apart, where r (m rows, nq + 2m inputs) goes in reverse mode. Apart is 142,000
+    operations against 161,000 for a TIAGo (11 joints); together 3,600 against 4,200 for
+    paper-2's agents."""
+    q, v, a, u, d = (ca.SX.sym(terms.name_in(k), terms.sparsity_in(k)) for k in range(terms.n_in()))
+    qdot, H, M, r = terms(q, v, a, u, d)
+    nq, m = q.shape[0], v.shape[0]
+    w = ca.vertcat(q, v, u)
+    together = ca.jacobian(ca.vertcat(qdot, r), w)
+    orders = [(together[:nq, :nq], together[nq:, :]), (ca.jacobian(qdot, q), ca.jacobian(r, w))]
+    forms = [
+        ca.Function(
+            "closed_chain_jacobian",
+            [q, v, a, u, d],
+            [M, H, qdot_q, *ca.horzsplit(r_w, [0, nq, nq + m, nq + 2 * m])],
+            ["q", "v_O", "a", "u", "grasp"],
+            ["M", "H", "qdot_q", "r_q", "r_v", "r_u"],
+        )
+        for qdot_q, r_w in orders
+    ]
+    return min(forms, key=lambda fn: fn.n_instructions())
+
+
+def dynamics_jacobian(f1_x: ca.MX, M: ca.MX, residual_z: ca.MX, f3_z: ca.MX, nx: int) -> ca.MX:
+    """d[f1; f2; f3]/dz of eq. (main_system), z = (x, u, theta), with f2 the object acceleration
+    ``a`` that solves the closed chain's equations of motion ``residual(z, a) = M a + b(z) = 0``.
 
     By the implicit function theorem ``df2/dz = -M^-1 d residual/dz`` at ``a = f2``, where
     ``residual`` is the Newton-Euler inverse dynamics of the chain: no derivative of M, of its
     inverse or of the Christoffel terms is formed (1.2-1.7x fewer operations than
-    differentiating f2 = M^-1 (..) itself, on the built-in teams). ``residual`` holds the
-    symbol ``a``, to be replaced by the nominal f2 (the derivative's caller has it).
+    differentiating f2 = M^-1 (..) itself, on the built-in teams). ``f1_x``: f1's Jacobian in
+    x (it depends on nothing else); ``f3_z``: f3's in z.
     """
-    return ca.vertcat(ca.jacobian(f1, z), -ca.solve(M, ca.jacobian(residual, z)), ca.jacobian(f3, z))
+    m, nz = M.shape[0], residual_z.shape[1]
+    Md, Dd = ca.SX.sym("M", m, m), ca.SX.sym("D", m, nz)
+    # M^-1 once, then a product: a quarter fewer operations than solving for every column of D
+    acceleration = ca.Function("acceleration_jacobian", [Md, Dd], [-ca.solve(Md, ca.SX.eye(m)) @ Dd])
+    return ca.vertcat(ca.horzcat(f1_x, ca.MX(m, nz - nx)), acceleration(M, ca.densify(residual_z)), f3_z)
 
 
 def grasp_matrix(object_jacobians: list[ca.SX]) -> ca.SX:
@@ -257,9 +323,7 @@ class System:
             J_dot = time_derivative(J, qi, dqi)
             B, N, g_q = joint_space_dynamics(agent.chain, qi, dqi)
             M, C, g = task_space_dynamics(J, B, N, g_q, qi, dqi, agent.resolution_weight(B))
-            grasp = self.grasps[i]
-            p_O_from_E = -fr.R @ ca.DM(grasp.rotation.T @ np.array(grasp.xyz))
-            J_O = S @ object_to_agent_jacobian(p_O_from_E) @ S.T
+            J_O = S @ object_to_agent_jacobian(-fr.R @ ca.DM(grasp_offset(self.grasps[i]))) @ S.T
             J_O_dot = time_derivative(J_O, qi, dqi)
             self.agent_terms.append(
                 ca.Function(
@@ -273,31 +337,23 @@ class System:
         # coupled terms along the state (qdot_i from f_3)
         Gs, G_dots, Ms, Cs, gs, qdots, p_Es, R_Es = [], [], [], [], [], [], [], []
         energy = 0
-        M_eff, bias, Gt_u = 0, 0, 0
-        # the object's acceleration as a free symbol: the residual of the closed chain's equations
-        # of motion at it gives f's Jacobian without differentiating through the mass matrix
-        # (see dynamics_jacobian)
-        a = ca.SX.sym("a", m)
-        residual = 0
+        M_eff, residual = 0, 0
+        # one closed_chain_terms per kind of agent (the grasp is its input); f_2 from the
+        # chain's residual at a = 0, its Jacobian from the residual's (dynamics_jacobian)
+        kinds: dict[str, ca.Function] = {}
+        self._chain_terms = []
+        for agent in self.agents:
+            terms = closed_chain_terms(agent, self.S)
+            self._chain_terms.append(kinds.setdefault(terms.serialize(), terms))
         residuals, bodies_c, bodies_P, bodies_Q, manip, links = [], [], [], [], [], []
         for i, agent in enumerate(self.agents):
             qi = q[self.q_slices[i]]
-            J, _, B, _, _, _, _, _, J_O, _, p_E, R_E = self.agent_terms[i](qi, ca.DM.zeros(agent.chain.nq))
-            # f_3: qdot_i = H_i v_O, H_i = J_i^W J_{O_i} (J_i^-1 J_{O_i} for a square J_i)
-            H = resolved_rates(J, J_O, agent.resolution_weight(B))
-            dqi = H @ v_O
-            J, _, B, _, _, M, C, g, J_O, J_O_dot, p_E, R_E = self.agent_terms[i](qi, dqi)
-            # The coupled terms through H_i: since G^T M_bar G = sum H_i^T B_i H_i etc.,
-            # f_2 needs no task-space inverses.
-            M_eff += H.T @ B @ H
-            # H^T (B H_dot v_O + N qdot + g_q) by Newton-Euler, with qddot = H_dot v_O
-            H_dot_v = ca.jtimes(H @ v_O, qi, dqi)
-            bias += H.T @ inverse_dynamics(agent.chain, qi, dqi, H_dot_v)
-            Gt_u += J_O.T @ u[i * m : (i + 1) * m]
-            # the same with the object accelerating at a: qddot = H a + H_dot v_O
-            residual += (
-                H.T @ inverse_dynamics(agent.chain, qi, dqi, H @ a + H_dot_v) - J_O.T @ u[i * m : (i + 1) * m]
+            dqi, H, M_i, r_i = self._chain_terms[i](
+                qi, v_O, ca.SX.zeros(m), u[i * m : (i + 1) * m], grasp_offset(self.grasps[i])
             )
+            J, _, B, _, _, M, C, g, J_O, J_O_dot, p_E, R_E = self.agent_terms[i](qi, dqi)
+            M_eff += M_i
+            residual += r_i
             Gs.append(J_O)
             G_dots.append(J_O_dot)
             Ms.append(M)
@@ -332,19 +388,20 @@ class System:
         g_t = g_O + G.T @ g_bar
         J_Or = S @ object_representation_jacobian(eta_O) @ S.T
         f1 = ca.solve(J_Or, v_O)
-        f2 = ca.solve(M_O + M_eff, Gt_u - C_O @ v_O - g_O - bias)
+        f2 = -ca.solve(M_O + M_eff, C_O @ v_O + g_O + residual)
         f3 = ca.vertcat(*qdots)
         energy += object_energy(obj, p_O, eta_O, v6)
         self.x_sym, self.u_sym, self.theta_sym = x, u, theta
         self.theta_nominal = self.object.parameters()
         f_expr = ca.vertcat(f1, f2, f3)
-        # f's Jacobian, given f's value (CasADi passes a Jacobian the nominal outputs)
-        xdot = ca.SX.sym("out_xdot", self.nx)
-        z = ca.vertcat(x, u, theta)
-        jac = dynamics_jacobian(f1, f3, M_O + M_eff, M_O @ a + C_O @ v_O + g_O + residual, z)
-        jac = ca.substitute(jac, a, xdot[m : 2 * m])
-        jac_blocks = ca.horzsplit(jac, [0, self.nx, self.nx + self.nu, z.shape[0]])
-        names_in, names_jac = ["x", "u", "theta", "out_xdot"], ["jac_xdot_x", "jac_xdot_u", "jac_xdot_theta"]
+        a = ca.SX.sym("a", m)
+        r_O = M_O @ a + C_O @ v_O + g_O  # the object's part of the chain's residual
+        object_part = ca.Function(
+            "object_jacobian",
+            [x, theta, a],
+            [M_O, ca.jacobian(r_O, x), ca.jacobian(r_O, theta), ca.jacobian(f1, x)],
+        )
+        jac_f = self._jacobian_function(object_part)
         # jac_penalty 0: derivatives of calls to f (in the MX transcription) go through its one
         # Jacobian, not through forward/reverse functions for each number of directions: 13x
         # less generated code for two 11-joint agents (229 -> 17 MB for IPOPT's jac_g)
@@ -354,28 +411,27 @@ class System:
             [f_expr],
             ["x", "u", "theta"],
             ["xdot"],
-            {
-                **CALL_DERIVATIVES,
-                "custom_jacobian": ca.Function("jac_f", [x, u, theta, xdot], jac_blocks, names_in, names_jac),
-            },
+            {**CALL_DERIVATIVES, "custom_jacobian": jac_f},
         )
         self.coupled_param = ca.Function(
             "coupled", [x, theta], [M_t, C_t, g_t, G, G_dot], ["x", "theta"], ["M", "C", "g", "G", "G_dot"]
         )
         self.energy_param = ca.Function("energy", [x, theta], [energy], ["x", "theta"], ["E"])
         nominal = ca.DM(self.theta_nominal)
-        f_nom, M_n, C_n, g_n, E_n, *jac_nom = ca.substitute(
-            [f_expr, M_t, C_t, g_t, energy, *jac_blocks[:2]], [theta], [nominal]
-        )
+        f_nom, M_n, C_n, g_n, E_n = ca.substitute([f_expr, M_t, C_t, g_t, energy], [theta], [nominal])
+        X, U, Theta, Xdot = (ca.MX.sym(jac_f.name_in(k), jac_f.sparsity_in(k)) for k in range(4))
         #: (x, u, theta) -> (df/dx, df/du) (:func:`dynamics_jacobian`)
         self.jacobians = ca.Function(
             "AB",
-            [x, u, theta],
-            ca.substitute(jac_blocks[:2], [xdot], [f_expr]),
+            [X, U, Theta],
+            jac_f(X, U, Theta, self.f_param(X, U, Theta))[:2],
             ["x", "u", "theta"],
             ["A", "B"],
         )
-        jac_nom_fn = ca.Function("jac_f", [x, u, xdot], jac_nom, ["x", "u", "out_xdot"], names_jac[:2])
+        names_jac = [jac_f.name_out(k) for k in range(2)]
+        jac_nom_fn = ca.Function(
+            "jac_f", [X, U, Xdot], jac_f(X, U, nominal, Xdot)[:2], ["x", "u", "out_xdot"], names_jac
+        )
         self.f = ca.Function(
             "f", [x, u], [f_nom], ["x", "u"], ["xdot"], {**CALL_DERIVATIVES, "custom_jacobian": jac_nom_fn}
         )
@@ -414,6 +470,50 @@ class System:
             fr = forward_kinematics(agent.chain, qi)["ee"]
             r = grasp_error(fr.p, fr.R, pO, RO, self.grasps[i])
             self._ik.append(ca.Function(f"ik_{i}", [xo, qi], [r, ca.jacobian(r, qi)]))
+
+    def _jacobian_function(self, object_part: ca.Function) -> ca.Function:
+        """f's Jacobian given f's value, ``(x, u, theta, out_xdot) -> (df/dx, df/du, df/dtheta)``
+        (CasADi passes a custom Jacobian the nominal outputs; :func:`dynamics_jacobian`):
+        ``object_part`` ``(x, theta, a) -> (M_O, dr_O/dx, dr_O/dtheta, df_1/dx)`` and one
+        :func:`closed_chain_jacobian` per kind of agent, called for each agent with its grasp,
+        so that the generated code holds one agent's derivatives once per kind."""
+        m, nx, nu, nq = self.m, self.nx, self.nu, self.nq
+        n_theta = len(OBJECT_PARAMETERS)
+        x, u, theta, xdot = (
+            ca.MX.sym(n, k) for n, k in (("x", nx), ("u", nu), ("theta", n_theta), ("out_xdot", nx))
+        )
+        v_O, a = x[m : 2 * m], xdot[m : 2 * m]
+        M, r_x, r_theta, f1_x = object_part(x, theta, a)
+        kinds: dict[int, ca.Function] = {}
+        r_v, r_q, r_u, f3_z = 0, [], [], []
+        for i, terms in enumerate(self._chain_terms):
+            if id(terms) not in kinds:
+                kinds[id(terms)] = closed_chain_jacobian(terms)
+            jac = kinds[id(terms)]
+            s, n = self.q_slices[i], self.nq_agent[i]
+            M_i, H, qdot_q, dr_q, dr_v, dr_u = jac(
+                x[2 * m + s.start : 2 * m + s.stop],
+                v_O,
+                a,
+                u[i * m : (i + 1) * m],
+                grasp_offset(self.grasps[i]),
+            )
+            M += M_i
+            r_v += dr_v
+            r_q.append(dr_q)
+            r_u.append(dr_u)
+            f3_z.append(
+                ca.horzcat(ca.MX(n, m), H, ca.MX(n, s.start), qdot_q, ca.MX(n, nq - s.stop + nu + n_theta))
+            )
+        residual_z = ca.horzcat(r_x + ca.horzcat(ca.MX(m, m), r_v, *r_q), *r_u, r_theta)
+        jac = dynamics_jacobian(f1_x, M, residual_z, ca.vertcat(*f3_z), nx)
+        return ca.Function(
+            "jac_f",
+            [x, u, theta, xdot],
+            ca.horzsplit(jac, [0, nx, nx + nu, nx + nu + n_theta]),
+            ["x", "u", "theta", "out_xdot"],
+            ["jac_xdot_x", "jac_xdot_u", "jac_xdot_theta"],
+        )
 
     # ------------------------------------------------------------------ numeric helpers
     @property
