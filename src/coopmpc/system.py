@@ -193,10 +193,11 @@ def dynamics_jacobian(f1_x: ca.MX, M: ca.MX, residual_z: ca.MX, f3_z: ca.MX, nx:
     x (it depends on nothing else); ``f3_z``: f3's in z.
     """
     m, nz = M.shape[0], residual_z.shape[1]
-    Md, Dd = ca.SX.sym("M", m, m), ca.SX.sym("D", m, nz)
+    # D keeps dr/dz's structure, so that f2's rows are zero where every row of dr/dz is
+    Md, Dd = ca.SX.sym("M", m, m), ca.SX.sym("D", residual_z.sparsity())
     # M^-1 once, then a product: a quarter fewer operations than solving for every column of D
     acceleration = ca.Function("acceleration_jacobian", [Md, Dd], [-ca.solve(Md, ca.SX.eye(m)) @ Dd])
-    return ca.vertcat(ca.horzcat(f1_x, ca.MX(m, nz - nx)), acceleration(M, ca.densify(residual_z)), f3_z)
+    return ca.vertcat(ca.horzcat(f1_x, ca.MX(m, nz - nx)), acceleration(M, residual_z), f3_z)
 
 
 def grasp_matrix(object_jacobians: list[ca.SX]) -> ca.SX:
