@@ -176,10 +176,25 @@ class ConstraintSet:
         return lo, hi
 
     def rows_function(self, rows: tuple[int, ...]) -> ca.Function:
-        """g(x, env)[rows] alone, inlined: only what those rows depend on is evaluated."""
+        """g(x, env)[rows] alone, inlined: only what those rows depend on is evaluated. Calls of
+        it are differentiated through those rows of g's own Jacobian, as calls of g are
+        (``jac_penalty`` 0): without that, CasADi generates a forward derivative for every
+        number of directions it meets (tiago-3-table's linearisation with the midpoints: 50 MB
+        of C)."""
         x, env = (ca.SX.sym(self.function.name_in(k), self.function.size1_in(k)) for k in range(2))
-        g = self.function(x, env)[list(rows)]
-        return ca.Function(f"{self.function.name()}_rows", [x, env], [g], ["x", "env"], ["g"])
+        rows = list(rows)
+        g = self.function(x, env)
+        jac_x, jac_env = self.function.jacobian()(x, env, g)
+        name = f"{self.function.name()}_rows"
+        jacobian = ca.Function(
+            f"jac_{name}",
+            [x, env, ca.SX.sym("out_g", len(rows))],
+            [jac_x[rows, :], jac_env[rows, :]],
+            ["x", "env", "out_g"],
+            ["jac_g_x", "jac_g_env"],
+        )
+        options = {**CALL_DERIVATIVES, "custom_jacobian": jacobian}
+        return ca.Function(name, [x, env], [g[rows]], ["x", "env"], ["g"], options)
 
     def margins(self, g: np.ndarray) -> np.ndarray:
         """Each row's relative distance to its nearer bound (:func:`relative_margins`); g one
