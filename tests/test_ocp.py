@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -141,7 +143,7 @@ def test_midpoints_check_the_speed_bounds_in_the_middle_of_every_substep(scenari
     """``controller.check_midpoints``: the speed rows at every substep's middle join the rows of
     every stage (with their bounds and slacks) and rti's first-interval check; the other rows
     stay at the substep ends."""
-    plain = scenario.ocp()
+    plain = Case(scenario.scenario.with_changes({"controller.check_midpoints": False})).ocp()
     ocp = Case(scenario.scenario.with_changes({"controller.check_midpoints": True})).ocp()
     speed = [i for i, kind in enumerate(ocp.state_set.kinds) if kind == "velocity"]
     substeps = scenario.controller.rk_substeps
@@ -165,6 +167,30 @@ def test_midpoints_check_the_speed_bounds_in_the_middle_of_every_substep(scenari
     lo, hi = ocp.state_set.tightened(0.01)
     np.testing.assert_array_equal(lower[: len(speed)], lo[speed])
     np.testing.assert_array_equal(upper[len(speed) : len(speed) + n], hi)
+
+
+def test_the_midpoint_rows_are_differentiated_through_their_rows_of_the_jacobian(scenario):
+    """The speed rows checked at the midpoints (``ConstraintSet.rows_function``) have those rows
+    of g's Jacobian as their own, equal to CasADi's AD of the rows; a linearisation with
+    midpoints calls them as it calls g, generating no forward derivatives of them (which
+    made tiago-3-table's linearisation 50 MB of C instead of 14)."""
+    ocp = Case(scenario.scenario.with_changes({"controller.check_midpoints": True})).ocp()
+    rows_fn = ocp.midpoint_constraints
+    rows = list(ocp._midpoint_rows)
+    x = moving_state(scenario)
+    env = ocp.state_set.env0
+    g = np.array(rows_fn(x, env)).ravel()
+    np.testing.assert_array_equal(g, ocp.state_set(x, env)[rows])
+    jac_x, _ = (np.array(ca.densify(v)) for v in rows_fn.jacobian()(x, env, g))
+    X = ca.SX.sym("x", len(x))
+    ad = ca.Function("ad", [X], [ca.jacobian(ocp.state_set.function(X, env)[rows], X)])
+    np.testing.assert_allclose(jac_x, np.array(ca.densify(ad(x))), rtol=1e-12, atol=1e-12)
+    nlp = ocp.transcribe(ca.MX)[0]
+    lin = ca.Function("lin", [nlp["x"], nlp["p"]], [ca.jacobian(nlp["g"], nlp["x"])])
+    source = ca.CodeGenerator("lin_midpoints")
+    source.add(lin)
+    code = source.dump()
+    assert f"jac_{rows_fn.name()}" in code and not re.search(rf"fwd\d+_{rows_fn.name()}", code)
 
 
 def test_midpoints_keep_a_speed_that_peaks_between_substep_ends_inside_its_bound():
