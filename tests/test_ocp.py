@@ -217,9 +217,11 @@ def test_midpoints_keep_a_speed_that_peaks_between_substep_ends_inside_its_bound
     assert speeds[False] > 1.0 > speeds[True]
 
 
-def test_interval_constraints_are_the_path_constraints_where_the_plant_goes(scenario, ocp):
+def test_interval_constraints_are_the_path_constraints_where_the_plant_goes(scenario):
     """The rows rti checks its first input with: the state constraints at the plant's own
-    states at the substep times and at the end of the interval, and the backoff margin."""
+    states at the substep times and at the end of the interval, and the backoff margin (the
+    substep ends only: the midpoints' rows are the test above's)."""
+    ocp = Case(scenario.scenario.with_changes({"controller.check_midpoints": False})).ocp()
     system = scenario.system
     x = moving_state(scenario)
     u = system.holding_wrench(x) + np.array([3, 2, 1, 0.3, 3, 2, -1, 0.2])
@@ -240,7 +242,12 @@ def test_interval_constraints_are_the_path_constraints_where_the_plant_goes(scen
 
 
 @pytest.mark.parametrize(
-    "changes", [{}, {"controller.check_midpoints": True}, {"controller.input_set": "torque"}]
+    "changes",
+    [
+        {"controller.check_midpoints": False},
+        {"controller.check_midpoints": True},
+        {"controller.input_set": "torque"},
+    ],
 )
 def test_the_transcriptions_first_interval_is_the_interval_check(scenario, changes):
     """rti checks its first input with the transcription's own evaluations of stage 0: they are

@@ -379,9 +379,10 @@ class ControllerSpec(Strict):
     weights: Weights
     rk_substeps: int = Field(2, ge=1, le=50)
     check_midpoints: bool = Field(
-        False,
-        description="check the path constraints in the middle of every RK4 substep as well (the cubic "
-        "Hermite interpolant of its ends), where a speed that turns between two substep ends peaks unseen",
+        True,
+        description="check the speed bounds in the middle of every RK4 substep as well (the cubic "
+        "Hermite interpolant of its ends), where a speed that turns between two substep ends peaks "
+        "unseen; false checks the substep ends only (an rti step 0.8-0.9 times as long)",
     )
     check_stop: bool = Field(
         False,
