@@ -149,8 +149,14 @@ def compute_violations(result) -> int:
     return compute_metrics(result).violation_points
 
 
+def substep_ends_only(name: str = "paper-1", **changes: object) -> Case:
+    """A built-in scenario with its path constraints at the substep ends only (no midpoints):
+    the first check point's rows are then the whole state set's."""
+    return Case(coopmpc.load_scenario(name).with_changes({"controller.check_midpoints": False, **changes}))
+
+
 def test_set_parameters_changes_bounds_and_weights_and_rejects_unknown_names():
-    ocp = case("paper-1").ocp()
+    ocp = substep_ends_only().ocp()
     ocp.set_parameters(u_max=np.full(8, 5.0), Q_diag=np.full(16, 1.0), backoff=0.05)
     u0 = ocp.layout.u_index(0)
     np.testing.assert_array_equal(ocp.ubw[u0], 5.0)
@@ -169,7 +175,7 @@ def test_a_state_margin_alone_moves_the_bounds_as_a_full_update_does():
     only): it must give what the full update of the situation gives."""
     from dataclasses import replace
 
-    quick, full = case("paper-1").ocp(), case("paper-1").ocp()
+    quick, full = substep_ends_only().ocp(), substep_ends_only().ocp()
     rng = np.random.default_rng(0)
     for _ in range(3):
         margin = rng.uniform(0.0, 2.0, len(quick.state_set.names))  # beyond the cap in places
@@ -190,7 +196,7 @@ def test_a_state_margin_alone_moves_the_bounds_as_a_full_update_does():
 
 def test_moving_obstacles_are_predicted_along_the_horizon():
     """The first interval's rows (what rti checks) meet the obstacle where it will be then."""
-    sc = Case(coopmpc.load_scenario("paper-1").with_changes({"obstacles.0.velocity": [0.3, -0.2, 0.0]}))
+    sc = substep_ends_only(**{"obstacles.0.velocity": [0.3, -0.2, 0.0]})
     ocp = sc.ocp()
     x = sc.x0
     u = sc.system.holding_wrench(x)
