@@ -100,9 +100,10 @@ def selection_matrix(task: tuple[str, ...]) -> np.ndarray:
     return np.eye(6)[[POSE_COORDS.index(c) for c in task]]
 
 
-def object_to_agent_jacobian(p_O_from_E: ca.SX) -> ca.SX:
-    """J_{O_i}: v_i = J_{O_i} v_O with p_O_from_E = p_O - p_{E_i} (eq. object-end-effector jacobian)."""
-    return ca.blockcat([[ca.DM.eye(3), skew(p_O_from_E)], [ca.DM.zeros(3, 3), ca.DM.eye(3)]])
+def object_to_agent_jacobian(R_E: ca.SX, d: ca.SX | np.ndarray) -> ca.SX:
+    """J_{O_i}: v_i = J_{O_i} v_O (eq. object-end-effector jacobian), with p_O - p_{E_i} = -R_{E_i} d_i
+    for the end-effector's rotation R_E and its grasp offset d (:func:`grasp_offset`)."""
+    return ca.blockcat([[ca.DM.eye(3), skew(-R_E @ d)], [ca.DM.zeros(3, 3), ca.DM.eye(3)]])
 
 
 def grasp_error(p_E: ca.SX, R_E: ca.SX, p_O: ca.SX, R_O: ca.SX, grasp: Grasp) -> ca.SX:
@@ -141,7 +142,7 @@ def closed_chain_terms(agent: Agent, S: np.ndarray) -> ca.Function:
     fr = forward_kinematics(agent.chain, q)["ee"]
     J = S @ geometric_jacobian(fr, fr.p, nq)
     B = joint_space_dynamics(agent.chain, q, ca.SX.sym("qdot", nq))[0]
-    J_O = S @ object_to_agent_jacobian(-fr.R @ d) @ S.T
+    J_O = S @ object_to_agent_jacobian(fr.R, d) @ S.T
     H = resolved_rates(J, J_O, agent.resolution_weight(B))
     qdot = H @ v
     qddot = H @ a + ca.jtimes(qdot, q, qdot)
@@ -324,7 +325,7 @@ class System:
             J_dot = time_derivative(J, qi, dqi)
             B, N, g_q = joint_space_dynamics(agent.chain, qi, dqi)
             M, C, g = task_space_dynamics(J, B, N, g_q, qi, dqi, agent.resolution_weight(B))
-            J_O = S @ object_to_agent_jacobian(-fr.R @ ca.DM(grasp_offset(self.grasps[i]))) @ S.T
+            J_O = S @ object_to_agent_jacobian(fr.R, ca.DM(grasp_offset(self.grasps[i]))) @ S.T
             J_O_dot = time_derivative(J_O, qi, dqi)
             self.agent_terms.append(
                 ca.Function(
