@@ -1,7 +1,8 @@
 """Where a real-time sample's time goes: ``python benchmarks/feedback.py [SCENARIOS] [--seconds S]``.
 
 Runs ``rti`` in the loop of ``examples/realtime_loop.py`` (``Controller.step`` at the
-measurement, ``Controller.prepare`` after the input; compiled, waiting for the compiler)
+measurement, ``Controller.prepare`` after the input; compiled, waiting for the compiler; ``--option
+KEY=VALUE`` sets an ``rti`` option, e.g. ``--option sensitivities=frozen``)
 and times the parts of both phases at every sample by wrapping them: the feedback's error
 margin at the measurement, its bounds, the QP step, the nonlinear check of the plan and
 the outcome; the preparation's prediction for the margin, the warm start's shift, the
@@ -23,6 +24,7 @@ from collections.abc import Callable
 import numpy as np
 
 import coopmpc
+from coopmpc.cli import key_value_pairs
 from coopmpc.controller import Controller, PredictionErrorMargin
 from coopmpc.ocp import OptimalControlProblem
 from coopmpc.simulation import Plant
@@ -61,11 +63,12 @@ def timed(times: list[float], method: Callable) -> Callable:
     return wrapper
 
 
-def run(scenario: str, seconds: float) -> dict[str, float]:
-    """Median microseconds of each part and of both phases over the loop of ``seconds``."""
+def run(scenario: str, seconds: float, options: dict | None = None) -> dict[str, float]:
+    """Median microseconds of each part and of both phases over the loop of ``seconds``, ``rti``
+    with ``options`` over its defaults."""
     problem = coopmpc.build(coopmpc.load_scenario(scenario))
     ocp = problem.ocp()
-    controller = Controller(ocp, make_backend("rti", ocp, {"wait_for_compiler": True}))
+    controller = Controller(ocp, make_backend("rti", ocp, {**(options or {}), "wait_for_compiler": True}))
     controller.wait_for_compiler()
     times: dict[str, list[float]] = defaultdict(list)
     originals = [(cls, name, getattr(cls, name)) for _, _, cls, name in PARTS]
@@ -96,8 +99,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("scenarios", nargs="*", default=["paper-1", "paper-2"])
     parser.add_argument("--seconds", type=float, default=30.0, help="simulated time per scenario")
+    parser.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an rti option (repeatable, values as YAML)",
+    )
     args = parser.parse_args()
-    results = {s: run(s, args.seconds) for s in args.scenarios}
+    options = key_value_pairs(args.option, "--option", "sensitivities=frozen")
+    results = {s: run(s, args.seconds, options) for s in args.scenarios}
     width = max(len(label) for _, label, _, _ in PARTS) + 2
     print(f"{'median us (share of its phase)':{width}s}" + "".join(f"{s:>20s}" for s in results))
     for phase in ("feedback", "preparation"):

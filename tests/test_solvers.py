@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import warnings
 from dataclasses import replace
 
@@ -283,3 +284,46 @@ def test_rti_with_frozen_sensitivities_steps_on_them_and_keeps_the_constraints()
     m = compute_metrics(result)
     assert m.fallbacks == 0 and m.violation_points == 0 and m.u_bound_violations == 0
     assert np.all(result.iterations[1:] >= 1) and np.median(result.iterations[1:]) == 1
+
+
+def calls_of(fn) -> dict[str, int]:
+    """How often each function is called in one evaluation of the MX function fn, through its calls."""
+    counts: dict[str, int] = {}
+    if fn.is_a("SXFunction"):
+        return counts
+    for k in range(fn.n_instructions()):
+        node = fn.instruction_MX(k)
+        if node.is_call():
+            called = node.which_function()
+            counts[called.name()] = counts.get(called.name(), 0) + 1
+            for name, n in calls_of(called).items():
+                counts[name] = counts.get(name, 0) + n
+    return counts
+
+
+def test_the_constraint_jacobian_evaluates_each_calls_derivative_once(rng):
+    """ground-4-3d's transcription needs more than CasADi's 64 directions per sweep: each
+    RK4 step's Jacobian and each check point's state-constraint Jacobian is evaluated once,
+    in rti's linearisations (exact and frozen) and in IPOPT's constraint Jacobian alike, and
+    the Jacobian is the one CasADi forms in several sweeps."""
+    import casadi as ca
+
+    sc = case("ground-4-3d")
+    ocp = sc.ocp()
+    gn = make_backend("rti", ocp, {"compile": False, "sensitivities": "frozen"}).gn
+    ipopt = make_backend("ipopt", ocp, {"compile": False})
+    for fn in (gn.lin, gn.step_lin, ipopt.solver.get_function("nlp_jac_g")):
+        counts = calls_of(fn)
+        # the step's derivative: its custom Jacobian (frozen), or a forward derivative (exact)
+        step_derivatives = sum(n for name, n in counts.items() if re.fullmatch(r"jac_F|fwd\d+_F", name))
+        assert step_derivatives == counts["F"] == ocp.N
+        assert counts["jac_state_constraints"] == counts["state_constraints"]
+        assert counts["jac_state_constraints_rows"] == counts["state_constraints_rows"]
+    nlp = ocp.transcribe(ca.MX)[0]
+    w, p = nlp["x"], nlp["p"]
+    swept = ca.Function("swept", [w, p], [ca.jacobian(nlp["g"], w)])
+    assert calls_of(swept)["jac_state_constraints"] > calls_of(swept)["state_constraints"]  # several sweeps
+    w0 = ocp.initial_guess(sc.x0) + 0.01 * rng.standard_normal(ocp.layout.nw)
+    p0 = ocp.parameters(sc.x0)
+    _, A, _ = gn.lin(w0, p0)
+    np.testing.assert_allclose(np.array(A), np.array(swept(w0, p0)), rtol=1e-12, atol=1e-12)

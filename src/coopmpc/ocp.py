@@ -73,6 +73,15 @@ from coopmpc.system import CALL_DERIVATIVES, System
 Sensitivities = Literal["exact", "frozen"]
 
 
+def one_sweep(n: int) -> dict:
+    """Options of a Jacobian in n columns (a transcription's, over its decision variables) that
+    seed all its directions in one sweep. CasADi seeds at most 64 per sweep by default, and
+    every sweep evaluates each function call's derivative again: the large teams' stage-wise
+    colourings need more than 64, so tiago-3-table's linearisation evaluated 4 RK4 Jacobians
+    for its 3 intervals and 12 of the state constraints' for its 9 check points."""
+    return {"max_num_dir": int(n)}
+
+
 def rk4_step(
     f: ca.Function,
     h: float,

@@ -24,7 +24,7 @@ from coopmpc.codegen import (
     still_compiling,
     wait_for_compiler,
 )
-from coopmpc.ocp import OptimalControlProblem
+from coopmpc.ocp import OptimalControlProblem, one_sweep
 from coopmpc.solvers import BackendOptions, Solution, judged, register
 
 IPOPT_DEFAULTS: dict[str, Any] = {
@@ -131,6 +131,9 @@ class NlpsolBackend:
         if time_limit is not None:
             self.options.update(self.time_limit_option(time_limit))
         nlp = ocp.transcribe(ca.MX)[0] if ocp.soft is None else ocp.soft_nlp(ca.MX)
+        # the constraint Jacobian in one sweep of its directions (as rti's linearisation)
+        given_oracle = self.options.get("oracle_options", {})
+        self.options["oracle_options"] = {**one_sweep(nlp["x"].numel()), **given_oracle}
         solver = ca.nlpsol("ocp", self.plugin, nlp, self.options)
         self._nlp = nlp
         #: the compiled oracles (some perhaps still compiling), and whether the solver runs

@@ -62,7 +62,7 @@ from coopmpc.codegen import (
     still_compiling,
     wait_for_compiler,
 )
-from coopmpc.ocp import OptimalControlProblem, Sensitivities
+from coopmpc.ocp import OptimalControlProblem, Sensitivities, one_sweep
 from coopmpc.solvers import Backend, BackendOptions, Solution, judged, register
 from coopmpc.solvers.condensing import CondensedQP
 
@@ -168,7 +168,8 @@ def _violation(g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
 def _linearisation(name: str, nlp: dict) -> ca.Function:
     """(w, p) -> (g, dg/dw, grad J) of a transcribed NLP."""
     w = nlp["x"]
-    return ca.Function(name, [w, nlp["p"]], [nlp["g"], ca.jacobian(nlp["g"], w), ca.gradient(nlp["f"], w)])
+    jac = ca.jacobian(nlp["g"], w, {"helper_options": one_sweep(w.numel())})
+    return ca.Function(name, [w, nlp["p"]], [nlp["g"], jac, ca.gradient(nlp["f"], w)])
 
 
 class GaussNewtonQP:
