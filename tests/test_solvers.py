@@ -318,7 +318,8 @@ def test_the_constraint_jacobian_evaluates_each_calls_derivative_once(rng):
         step_derivatives = sum(n for name, n in counts.items() if re.fullmatch(r"jac_F|fwd\d+_F", name))
         assert step_derivatives == counts["F"] == ocp.N
         assert counts["jac_state_constraints"] == counts["state_constraints"]
-        assert counts["jac_state_constraints_rows"] == counts["state_constraints_rows"]
+        for rows in ("midpoint", "barrier"):
+            assert counts[f"jac_state_constraints_{rows}"] == counts[f"state_constraints_{rows}"] > 0
     nlp = ocp.transcribe(ca.MX)[0]
     w, p = nlp["x"], nlp["p"]
     swept = ca.Function("swept", [w, p], [ca.jacobian(nlp["g"], w)])

@@ -175,8 +175,9 @@ class ConstraintSet:
         hi[fin_hi] -= backoff * np.where(hi[fin_hi] == 0, 1.0, np.abs(hi[fin_hi]))
         return lo, hi
 
-    def rows_function(self, rows: tuple[int, ...]) -> ca.Function:
-        """g(x, env)[rows] alone, inlined: only what those rows depend on is evaluated. Calls of
+    def rows_function(self, rows: tuple[int, ...], label: str) -> ca.Function:
+        """g(x, env)[rows] alone, inlined, named ``<g's name>_<label>``: only what those rows
+        depend on is evaluated. Calls of
         it are differentiated through those rows of g's own Jacobian, as calls of g are
         (``jac_penalty`` 0): without that, CasADi generates a forward derivative for every
         number of directions it meets (tiago-3-table's linearisation with the midpoints: 50 MB
@@ -185,7 +186,7 @@ class ConstraintSet:
         rows = list(rows)
         g = self.function(x, env)
         jac_x, jac_env = self.function.jacobian()(x, env, g)
-        name = f"{self.function.name()}_rows"
+        name = f"{self.function.name()}_{label}"
         jacobian = ca.Function(
             f"jac_{name}",
             [x, env, ca.SX.sym("out_g", len(rows))],

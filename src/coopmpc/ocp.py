@@ -575,7 +575,13 @@ class OptimalControlProblem:
             i for i, kind in enumerate(self.state_set.kinds) if config.midpoints and kind == "velocity"
         )
         self.midpoint_constraints = (
-            self.state_set.rows_function(self._midpoint_rows) if config.midpoints else None
+            self.state_set.rows_function(self._midpoint_rows, "midpoint") if config.midpoints else None
+        )
+        # the barrier's h(x_k) at each node: the collision rows alone (their Jacobian is a
+        # quarter of the whole set's on tiago-3-table)
+        barrier_rows = tuple(np.nonzero(self._barrier)[0].tolist())
+        self.barrier_constraints = (
+            self.state_set.rows_function(barrier_rows, "barrier") if barrier_rows else None
         )
         # the state rows of interval_constraints, check point after check point
         every = np.arange(len(self.state_set.kinds))
@@ -903,7 +909,7 @@ class OptimalControlProblem:
         for k in range(N):
             x_next, x_sub = F(Xs[k], Us[k], theta)
             states = [x_sub[:, j] for j in range(checks - 1)] + [x_next]
-            h_now = g_fn(Xs[k], P_.obstacle_env(p, k * self.h))[barrier] if barrier else None
+            h_now = self.barrier_constraints(Xs[k], P_.obstacle_env(p, k * self.h)) if barrier else None
             # the state rows at each check point j, evaluated once (the node and the barrier rows
             # take their entries from the same evaluation)
             at_check = [
