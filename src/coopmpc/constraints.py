@@ -177,11 +177,10 @@ class ConstraintSet:
 
     def rows_function(self, rows: tuple[int, ...], label: str) -> ca.Function:
         """g(x, env)[rows] alone, inlined, named ``<g's name>_<label>``: only what those rows
-        depend on is evaluated. Calls of
-        it are differentiated through those rows of g's own Jacobian, as calls of g are
-        (``jac_penalty`` 0): without that, CasADi generates a forward derivative for every
-        number of directions it meets (tiago-3-table's linearisation with the midpoints: 50 MB
-        of C)."""
+        depend on is evaluated. Calls of it are differentiated through those rows of g's own
+        Jacobian, as calls of g are (``jac_penalty`` 0): without that, CasADi generates a
+        forward derivative for every number of directions it meets (tiago-3-table's
+        linearisation with the midpoints: 50 MB of C)."""
         x, env = (ca.SX.sym(self.function.name_in(k), self.function.size1_in(k)) for k in range(2))
         rows = list(rows)
         g = self.function(x, env)

@@ -76,9 +76,10 @@ Sensitivities = Literal["exact", "frozen"]
 def one_sweep(n: int) -> dict:
     """Options of a Jacobian in n columns (a transcription's, over its decision variables) that
     seed all its directions in one sweep. CasADi seeds at most 64 per sweep by default, and
-    every sweep evaluates each function call's derivative again: the large teams' stage-wise
-    colourings need more than 64, so tiago-3-table's linearisation evaluated 4 RK4 Jacobians
-    for its 3 intervals and 12 of the state constraints' for its 9 check points."""
+    each sweep evaluates again the derivative of every call its seeds reach: the large teams'
+    stage-wise colourings need more than 64, so tiago-3-table's linearisation evaluated 4 RK4
+    Jacobians for its 3 intervals and 12 state-constraint Jacobians for its 9 calls (6 check
+    points and the barrier's h(x_k) at 3 nodes)."""
     return {"max_num_dir": int(n)}
 
 

@@ -131,9 +131,11 @@ class NlpsolBackend:
         if time_limit is not None:
             self.options.update(self.time_limit_option(time_limit))
         nlp = ocp.transcribe(ca.MX)[0] if ocp.soft is None else ocp.soft_nlp(ca.MX)
-        # the constraint Jacobian in one sweep of its directions (as rti's linearisation)
+        # the constraint Jacobian in one sweep of its directions (as rti's linearisation); nlpsol
+        # passes its verbose and regularity_check to the oracle only without oracle_options
+        passed = {k: self.options[k] for k in ("verbose", "regularity_check") if k in self.options}
         given_oracle = self.options.get("oracle_options", {})
-        self.options["oracle_options"] = {**one_sweep(nlp["x"].numel()), **given_oracle}
+        self.options["oracle_options"] = {**one_sweep(nlp["x"].numel()), **passed, **given_oracle}
         solver = ca.nlpsol("ocp", self.plugin, nlp, self.options)
         self._nlp = nlp
         #: the compiled oracles (some perhaps still compiling), and whether the solver runs
