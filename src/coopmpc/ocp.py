@@ -570,6 +570,9 @@ class OptimalControlProblem:
         self._barrier = np.array(
             [config.barrier and k in COLLISION_KINDS for k in self.state_set.kinds], bool
         )
+        # the state rows held plainly and the collision rows held as the barrier
+        self._plain_rows = np.nonzero(~self._barrier)[0].tolist()
+        self._barrier_rows = np.nonzero(self._barrier)[0].tolist()
         self._blocks: dict[int, list[RowBlock]] = {}  # _stage_blocks, per stage (the structure)
         # the rows checked in the middle of every RK4 substep (config.midpoints): the speed bounds
         self._midpoint_rows = tuple(
@@ -580,9 +583,8 @@ class OptimalControlProblem:
         )
         # the barrier's h(x_k) at each node: the collision rows alone (their Jacobian is a
         # quarter of the whole set's on tiago-3-table)
-        barrier_rows = tuple(np.nonzero(self._barrier)[0].tolist())
         self.barrier_constraints = (
-            self.state_set.rows_function(barrier_rows, "barrier") if barrier_rows else None
+            self.state_set.rows_function(tuple(self._barrier_rows), "barrier") if self._barrier_rows else None
         )
         # the state rows of interval_constraints, check point after check point
         every = np.arange(len(self.state_set.kinds))
@@ -836,8 +838,7 @@ class OptimalControlProblem:
             return []
         nx, cs, cfg = self.system.nx, self.state_set, self.config
         checks = cfg.checks
-        plain = [i for i in range(len(cs.kinds)) if not self._barrier[i]]
-        barrier = [i for i in range(len(cs.kinds)) if self._barrier[i]]
+        plain, barrier = self._plain_rows, self._barrier_rows
         blocks = [RowBlock("zero", 0, [f"gap {k}"] * nx, ["gap"] * nx)]
         if k == 0:
             blocks.append(RowBlock("zero", 0, ["initial state"] * nx, ["initial"] * nx))
@@ -901,8 +902,7 @@ class OptimalControlProblem:
         theta, gamma = p[P_["theta"]], p[P_["gamma"]]
         Xs = [W[layout.x_index(k)] for k in range(N + 1)]
         Us = [W[layout.u_index(k)] for k in range(N)]
-        plain = np.nonzero(~self._barrier)[0].tolist()
-        barrier = np.nonzero(self._barrier)[0].tolist()
+        plain, barrier = self._plain_rows, self._barrier_rows
         g_fn = self.state_set.function
         checks = cfg.checks
         rows, ng_stage, J = [], [], 0
