@@ -174,11 +174,55 @@ def test_missing_compiler_falls_back(tmp_path: Path, monkeypatch: pytest.MonkeyP
     assert not (tmp_path / "cache").exists()
 
 
+def calling_function() -> ca.Function:
+    """An MX function that calls make_function's twice and its Jacobian once."""
+    g = make_function()
+    x, p = ca.MX.sym("x", 3), ca.MX.sym("p", 2)
+    y1, _ = g(x, p)
+    y2, z2 = g(2 * x, p)
+    jac = ca.jacobian(y1 + y2, x)
+    return ca.Function("calls", [x, p], [y1 * z2, jac])
+
+
+def long_function() -> ca.Function:
+    """An SX function of 40,000 instructions: its source is mostly instructions, not preamble."""
+    x = ca.SX.sym("x", 3)
+    y = x
+    for k in range(10_000):
+        y = ca.sin(y[[1, 2, 0]]) * (1.0 + 1e-4 * k) + x
+    return ca.Function("long", [x], [y])
+
+
+@pytest.mark.parametrize(
+    "fn", [make_function, calling_function, long_function], ids=["sx", "mx-calls", "long"]
+)
+def test_least_source_megabytes_bounds_the_generated_source(fn) -> None:
+    """The bound from the instructions (each called function counted once, as its C holds it
+    once) is below the generated source's size, and, where the instructions make the source,
+    not far below."""
+    f = fn()
+    source = len(codegen._generate_source(f, False)) / 1e6
+    least = codegen.least_source_megabytes(f)
+    assert 0 < least <= source
+    if fn is long_function:
+        assert least > 0.4 * source
+
+
 @needs_compiler
-def test_source_above_the_size_limit_stays_in_the_vm(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("COOPMPC_COMPILE_MAX_MB", "0.0001")
+@pytest.mark.parametrize("bounded", [True, False], ids=["by-instructions", "generated"])
+def test_source_above_the_size_limit_stays_in_the_vm(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, bounded: bool
+) -> None:
+    """Above the limit by its instructions' bound, a function is not even generated; above it
+    by its generated source (the bound below the limit), it is generated, not compiled."""
     f = make_function()
-    with pytest.warns(CompileWarning, match=r"C source is .* MB, above the limit.*COOPMPC_COMPILE_MAX_MB"):
+    least = codegen.least_source_megabytes(f)
+    monkeypatch.setenv("COOPMPC_COMPILE_MAX_MB", str(least / 2 if bounded else least * 1.01))
+    if bounded:
+        monkeypatch.setattr(codegen, "_generate_source", no_compiler_run)
+    monkeypatch.setattr(codegen, "_run_compiler", no_compiler_run)
+    size = ("at least " if bounded else "") + "[0-9.e-]+ MB"
+    with pytest.warns(CompileWarning, match=rf"C source is {size}, above the limit.*COOPMPC_COMPILE_MAX_MB"):
         res = compile_function_info(f, cache_dir=tmp_path)
     assert res.status == "fallback" and res.function is f
     assert not list(tmp_path.glob("*.so"))

@@ -227,6 +227,30 @@ def test_ipopt_retries_on_the_exact_hessian_where_l_bfgs_ends_without_a_solution
     assert not make_backend("ipopt", ocp, {}, time_limit=1.0).retry  # default: off under a time limit
 
 
+@pytest.mark.parametrize("compiled", [True, False], ids=["compile", "vm"])
+def test_the_exact_hessian_retry_is_compiled_as_its_back_end(monkeypatch, compiled):
+    """The retry's back-end compiles as the L-BFGS one does (the same oracles, so cache hits,
+    and the Hessian of the Lagrangian), in the background unless told to wait; without
+    ``compile`` nothing is compiled. The compiler is replaced by a record of what it is given."""
+    from coopmpc.solvers import nlp
+
+    asked: list[tuple[list[str], bool]] = []
+
+    def record(functions, wait):
+        asked.append(([f.name() for f in functions], wait))
+        return list(functions)
+
+    monkeypatch.setattr(nlp, "compile_functions", record)
+    backend = make_backend("ipopt", case("paper-1").ocp(), {"compile": compiled})
+    backend.exact_hessian()
+    if not compiled:
+        assert asked == []
+        return
+    oracles = ["nlp_f", "nlp_g", "nlp_jac_g", "nlp_grad_f"]
+    assert asked == [(oracles, False), ([*oracles, "nlp_hess_l"], False)]
+    assert backend.exact_hessian().options["compile"] is True
+
+
 def test_rti_cold_start_cut_by_its_time_limit_goes_on_at_the_next_sample(monkeypatch):
     """paper-1's cold start (19 SQP iterations), on a clock that advances one unit per reading
     and a time limit of 5 units (5 SQP iterations): each call ends at the limit, and the next

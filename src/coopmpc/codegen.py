@@ -46,7 +46,9 @@ the default flags are asked for.
 If no compiler is found, or generating or compiling fails, or the source is larger than
 ``$COOPMPC_COMPILE_MAX_MB`` (default 40 MB: the oracles of large teams of long chains, which would take
 gcc hours), a :class:`CompileWarning` is emitted and the original ``fn`` is returned, so the caller
-still runs (in CasADi's virtual machine, just slower).
+still runs (in CasADi's virtual machine, just slower).  A function whose instructions alone bound its
+source above the limit (:func:`least_source_megabytes`) is not even generated: a large team's exact
+Hessian of the Lagrangian is 570-700 MB of C, a minute and a half of generating to throw away.
 
 Derivatives
 -----------
@@ -247,6 +249,43 @@ def _generate_source(fn: ca.Function, with_derivatives: bool) -> str:
     return cg.dump()
 
 
+#: fewest bytes of C that CasADi writes per instruction of a function (``  a1=(a2*a3);`` and a
+#: line break): its sources have 24-27 (paper-1's and paper-2's exact Hessians 24-25, ground-4-3d's
+#: 27 over 20.8 M instructions)
+MIN_SOURCE_BYTES_PER_INSTRUCTION = 14
+
+
+def _instructions(fn: ca.Function, seen: set[str]) -> int:
+    """Instructions of ``fn`` and of every function it calls, each function counted once (the C
+    source holds each once); ``seen``: the names already counted."""
+    if fn.name() in seen:
+        return 0
+    seen.add(fn.name())
+    total = fn.n_instructions()
+    if not fn.is_a("SXFunction"):
+        for k in range(total):
+            node = fn.instruction_MX(k)
+            if node.is_call():
+                total += _instructions(node.which_function(), seen)
+    return total
+
+
+def least_source_megabytes(fn: ca.Function) -> float:
+    """A lower bound of the size of ``fn``'s C source (MB), from its instructions, without
+    generating it: generating takes a minute per 500 MB (a large team's exact Hessian)."""
+    return _instructions(fn, set()) * MIN_SOURCE_BYTES_PER_INSTRUCTION / 1e6
+
+
+def _too_large(name: str, megabytes: float, limit: float, bounded: bool) -> None:
+    how = "at least " if bounded else ""
+    why = "bounded from its instructions, not generated; " if bounded else ""
+    _warn(
+        f"not compiling CasADi function {name!r}: its C source is {how}{megabytes:.3g} MB, above the limit "
+        f"of {limit:g} MB ({why}gcc -O3 needs about half a minute per MB and GBs of memory); CasADi's "
+        "virtual machine evaluates it instead. Set COOPMPC_COMPILE_MAX_MB to compile it anyway"
+    )
+
+
 def _digest(source: str, command: Sequence[str]) -> str:
     h = hashlib.sha256()
     for part in (source, "\0".join(command), platform.machine(), sys.platform):
@@ -295,6 +334,11 @@ def _locate(
         )
         return CompileResult(fn, "fallback", None, None)
 
+    limit = max_source_megabytes()
+    least = least_source_megabytes(fn)
+    if least > limit:  # not even generated
+        _too_large(name, least, limit, bounded=True)
+        return CompileResult(fn, "fallback", None, None)
     try:
         source = _generate_source(fn, with_derivatives)
     except RuntimeError as exc:
@@ -327,13 +371,8 @@ def _locate(
         )
 
     megabytes = len(source) / 1e6
-    limit = max_source_megabytes()
     if megabytes > limit:
-        _warn(
-            f"not compiling CasADi function {name!r}: its C source is {megabytes:.0f} MB, above the limit of "
-            f"{limit:g} MB (gcc -O3 needs about half a minute per MB and GBs of memory); CasADi's virtual "
-            "machine evaluates it instead. Set COOPMPC_COMPILE_MAX_MB to compile it anyway"
-        )
+        _too_large(name, megabytes, limit, bounded=False)
         return CompileResult(fn, "fallback", None, digest)
     return _Job(fn, source, command, digest, library, _identity(library))
 

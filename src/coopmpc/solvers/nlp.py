@@ -253,15 +253,16 @@ class IpoptBackend(NlpsolBackend):
         return {"ipopt.max_wall_time": float(seconds)}
 
     def exact_hessian(self) -> IpoptBackend:
-        """This back-end on the exact Hessian of the Lagrangian, in CasADi's virtual machine:
-        the Hessian's C source is large (43 MB for paper-2, beyond what is compiled), and
-        generating it alone would keep a larger team's first retry waiting for minutes. Its
-        build is not cheap either: 85 s and 6.5 GB of memory for tiago-3-table's OCP, then
-        about 10 s per iteration (docs/solvers.md)."""
+        """This back-end on the exact Hessian of the Lagrangian, compiled as the back-end is
+        (``compile``, ``wait_for_compiler``): built at the first solve that needs it, its oracles
+        but the Hessian are the back-end's own (cache hits), and the Hessian, 15-19 MB of C for
+        the paper teams, compiles in about two minutes at -O1 while CasADi's virtual machine
+        solves (8x slower: 180 against 19 ms per evaluation on paper-2). A larger team's Hessian
+        (570-700 MB) stays in the virtual machine: its build takes 11-85 s and up to 6.5 GB of
+        memory (tiago-3-table), then seconds per iteration (docs/solvers.md)."""
         if self._exact is None:
             options = {
                 **self.given,
-                "compile": False,
                 "ipopt.hessian_approximation": "exact",
                 "exact_hessian_retry": False,
             }
