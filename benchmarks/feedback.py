@@ -1,6 +1,7 @@
 """Where a real-time sample's time goes: ``python benchmarks/feedback.py [SCENARIOS] [--seconds S]``.
 
-Runs ``rti`` in the loop of ``examples/realtime_loop.py`` (``Controller.step`` at the
+Scenarios: built-in names, files, or ``team-N`` (the N-agent team of ``coopmpc bench``'s
+scaling study). Runs ``rti`` in the loop of ``examples/realtime_loop.py`` (``Controller.step`` at the
 measurement, ``Controller.prepare`` after the input; compiled, waiting for the compiler; ``--option
 KEY=VALUE`` sets an ``rti`` option, e.g. ``--option sensitivities=frozen``)
 and times the parts of both phases at every sample by wrapping them: the feedback's error
@@ -24,6 +25,7 @@ from collections.abc import Callable
 import numpy as np
 
 import coopmpc
+from coopmpc.bench import team_scenario
 from coopmpc.cli import key_value_pairs
 from coopmpc.controller import Controller, PredictionErrorMargin
 from coopmpc.ocp import OptimalControlProblem
@@ -63,10 +65,17 @@ def timed(times: list[float], method: Callable) -> Callable:
     return wrapper
 
 
+def scenario_named(name: str) -> coopmpc.Scenario:
+    """A built-in scenario or file, or ``team-N``: the N-agent team of the scaling study."""
+    if name.startswith("team-") and name[5:].isdigit():
+        return team_scenario(int(name[5:]))
+    return coopmpc.load_scenario(name)
+
+
 def run(scenario: str, seconds: float, options: dict | None = None) -> dict[str, float]:
     """Median microseconds of each part and of both phases over the loop of ``seconds``, ``rti``
     with ``options`` over its defaults."""
-    problem = coopmpc.build(coopmpc.load_scenario(scenario))
+    problem = coopmpc.build(scenario_named(scenario))
     ocp = problem.ocp()
     controller = Controller(ocp, make_backend("rti", ocp, {**(options or {}), "wait_for_compiler": True}))
     controller.wait_for_compiler()
