@@ -3,8 +3,8 @@
 Each validates (grasps, bounds, clearances at start and goal), its coupled model
 passes the physics checks that hold for any team (M~ SPD, M~_dot - 2 C~ skew,
 energy balance, grasp kept along f), and a short closed loop of it runs with no
-constraint violated at any recorded point. The full runs (convergence) are the
-README's and docs/results.md's, measured with ``coopmpc run``.
+constraint violated at any recorded point. The full runs (convergence) are
+docs/scenarios.md's and docs/benchmarks.md's, measured with ``coopmpc run``.
 """
 
 from __future__ import annotations

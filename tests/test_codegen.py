@@ -174,18 +174,27 @@ def test_missing_compiler_falls_back(tmp_path: Path, monkeypatch: pytest.MonkeyP
     assert not (tmp_path / "cache").exists()
 
 
-def calling_function() -> ca.Function:
-    """An MX function that calls make_function's twice and its Jacobian once."""
+def calling_function(twice: bool = True) -> ca.Function:
+    """An MX function that calls make_function's (twice, or once) and a derivative of it."""
     g = make_function()
     x, p = ca.MX.sym("x", 3), ca.MX.sym("p", 2)
-    y1, _ = g(x, p)
-    y2, z2 = g(2 * x, p)
-    jac = ca.jacobian(y1 + y2, x)
-    return ca.Function("calls", [x, p], [y1 * z2, jac])
+    y, z = g(x, p)
+    if twice:
+        y2, z = g(2 * x, p)
+        y = y + y2
+    return ca.Function("calls", [x, p], [y * z, ca.jacobian(y, x)])
+
+
+def mapping_function() -> ca.Function:
+    """An MX function that calls a map of make_function's (CasADi generates it, but a map
+    has no instructions to count)."""
+    x, p = ca.MX.sym("x", 3, 4), ca.MX.sym("p", 2)
+    y, z = make_function().map(4)(x, p)
+    return ca.Function("mapping", [x, p], [ca.sin(y), z])
 
 
 def long_function() -> ca.Function:
-    """An SX function of 40,000 instructions: its source is mostly instructions, not preamble."""
+    """An SX function of 100,000 instructions: its source is mostly instructions, not preamble."""
     x = ca.SX.sym("x", 3)
     y = x
     for k in range(10_000):
@@ -194,18 +203,33 @@ def long_function() -> ca.Function:
 
 
 @pytest.mark.parametrize(
-    "fn", [make_function, calling_function, long_function], ids=["sx", "mx-calls", "long"]
+    "fn",
+    [make_function, calling_function, mapping_function, long_function],
+    ids=["sx", "mx-calls", "mx-map", "long"],
 )
 def test_least_source_megabytes_bounds_the_generated_source(fn) -> None:
-    """The bound from the instructions (each called function counted once, as its C holds it
-    once) is below the generated source's size, and, where the instructions make the source,
-    not far below."""
+    """The bound from the instructions is below the generated source's size, and, where the
+    instructions make the source, not far below."""
     f = fn()
     source = len(codegen._generate_source(f, False)) / 1e6
     least = codegen.least_source_megabytes(f)
     assert 0 < least <= source
     if fn is long_function:
-        assert least > 0.4 * source
+        assert least > 0.3 * source
+
+
+def test_least_source_megabytes_counts_a_function_called_twice_once() -> None:
+    """Its C body is written once: calling it a second time adds the caller's instructions
+    for the call, not the function's."""
+    once, twice = calling_function(twice=False), calling_function(twice=True)
+    per_instruction = codegen.MIN_SOURCE_BYTES_PER_INSTRUCTION / 1e6
+    added = codegen.least_source_megabytes(twice) - codegen.least_source_megabytes(once)
+    assert added <= (twice.n_instructions() - once.n_instructions()) * per_instruction + 1e-12
+    assert added < make_function().n_instructions() * per_instruction
+
+
+def not_generated(*args, **kwargs):
+    raise AssertionError(f"no source may be generated for a function surely above the limit: {args}")
 
 
 @needs_compiler
@@ -219,7 +243,7 @@ def test_source_above_the_size_limit_stays_in_the_vm(
     least = codegen.least_source_megabytes(f)
     monkeypatch.setenv("COOPMPC_COMPILE_MAX_MB", str(least / 2 if bounded else least * 1.01))
     if bounded:
-        monkeypatch.setattr(codegen, "_generate_source", no_compiler_run)
+        monkeypatch.setattr(codegen, "_generate_source", not_generated)
     monkeypatch.setattr(codegen, "_run_compiler", no_compiler_run)
     size = ("at least " if bounded else "") + "[0-9.e-]+ MB"
     with pytest.warns(CompileWarning, match=rf"C source is {size}, above the limit.*COOPMPC_COMPILE_MAX_MB"):

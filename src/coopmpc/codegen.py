@@ -44,11 +44,13 @@ faster with ``-O1`` at about the same speed, so sources above ``LARGE_SOURCE_MB`
 the default flags are asked for.
 
 If no compiler is found, or generating or compiling fails, or the source is larger than
-``$COOPMPC_COMPILE_MAX_MB`` (default 40 MB: the oracles of large teams of long chains, which would take
-gcc hours), a :class:`CompileWarning` is emitted and the original ``fn`` is returned, so the caller
-still runs (in CasADi's virtual machine, just slower).  A function whose instructions alone bound its
-source above the limit (:func:`least_source_megabytes`) is not even generated: a large team's exact
-Hessian of the Lagrangian is 570-700 MB of C, a minute and a half of generating to throw away.
+``$COOPMPC_COMPILE_MAX_MB`` (default 40 MB: at ``-O1`` gcc takes 7-12 s and 0.1 GB of memory per
+MB), a :class:`CompileWarning` is emitted and the original ``fn`` is returned, so the caller still
+runs (in CasADi's virtual machine, just slower).  A function whose instructions alone bound its
+source above the limit (:func:`least_source_megabytes`) is not even generated, nor looked up in
+the cache (a library compiled under a raised limit is found only under that limit): a large
+team's exact Hessian of the Lagrangian is 570-700 MB of C, a minute and a half of generating to
+throw away.
 
 Derivatives
 -----------
@@ -249,24 +251,25 @@ def _generate_source(fn: ca.Function, with_derivatives: bool) -> str:
     return cg.dump()
 
 
-#: fewest bytes of C that CasADi writes per instruction of a function (``  a1=(a2*a3);`` and a
-#: line break): its sources have 24-27 (paper-1's and paper-2's exact Hessians 24-25, ground-4-3d's
-#: 27 over 20.8 M instructions)
-MIN_SOURCE_BYTES_PER_INSTRUCTION = 14
+#: fewest bytes of C that CasADi writes per instruction of a function: ``  a1=3.;`` and its line
+#: break (a constant); its sources have 24-27 on average (paper-1's and paper-2's exact Hessians
+#: 24-25, ground-4-3d's 27 over 20.8 M instructions)
+MIN_SOURCE_BYTES_PER_INSTRUCTION = 9
 
 
 def _instructions(fn: ca.Function, seen: set[str]) -> int:
-    """Instructions of ``fn`` and of every function it calls, each function counted once (the C
-    source holds each once); ``seen``: the names already counted."""
-    if fn.name() in seen:
+    """Instructions of ``fn`` and of every function it calls, each called function counted
+    once (its C body is written once); ``seen``: the names counted so far. Two functions of
+    one name count once, and functions that are neither SX nor MX (a map, an external) not
+    at all: an undercount, so the bound stays a lower one."""
+    if fn.name() in seen or not (fn.is_a("SXFunction") or fn.is_a("MXFunction")):
         return 0
     seen.add(fn.name())
     total = fn.n_instructions()
-    if not fn.is_a("SXFunction"):
+    if fn.is_a("MXFunction"):
         for k in range(total):
-            node = fn.instruction_MX(k)
-            if node.is_call():
-                total += _instructions(node.which_function(), seen)
+            if fn.instruction_id(k) == ca.OP_CALL:
+                total += _instructions(fn.instruction_MX(k).which_function(), seen)
     return total
 
 
@@ -281,8 +284,9 @@ def _too_large(name: str, megabytes: float, limit: float, bounded: bool) -> None
     why = "bounded from its instructions, not generated; " if bounded else ""
     _warn(
         f"not compiling CasADi function {name!r}: its C source is {how}{megabytes:.3g} MB, above the limit "
-        f"of {limit:g} MB ({why}gcc -O3 needs about half a minute per MB and GBs of memory); CasADi's "
-        "virtual machine evaluates it instead. Set COOPMPC_COMPILE_MAX_MB to compile it anyway"
+        f"of {limit:g} MB ({why}gcc at -O1 needs 7-12 s and 0.1 GB of memory per MB); CasADi's "
+        "virtual machine evaluates it instead. Set COOPMPC_COMPILE_MAX_MB above it to compile it anyway "
+        "(and keep it set in the runs that are to use the compiled code)"
     )
 
 
