@@ -369,3 +369,41 @@ def test_mx_transcription_matches_the_sx_one(ocp, scenario):
     assert eq == ocp.equality and ng_stage == ocp.ng_stage
     nx = scenario.system.nx
     assert len(ocp.lbg) == ocp.N * nx + sum(ng_stage)  # stage-wise: gaps plus per-stage constraints
+
+
+def test_the_rk4_steps_derivative_evaluates_fs_jacobian_once_per_stage():
+    """An RK4 step of more than CasADi's 64 directions per sweep (here 80 inputs, as the
+    8-agent team's 69): its Jacobian, formed by forward derivatives of the step, evaluates
+    f's Jacobian once per evaluation of f in the step, not once per sweep, and is exact
+    against finite differences."""
+    from coopmpc.system import CALL_DERIVATIVES
+
+    rng = np.random.default_rng(3)
+    x, u = ca.SX.sym("x", 50), ca.SX.sym("u", 30)
+    A, B = rng.standard_normal((50, 50)) / 10, rng.standard_normal((50, 30))
+    f = ca.Function("f", [x, u], [ca.mtimes(A, ca.sin(x)) + ca.mtimes(B, u) * ca.cos(x[0])], CALL_DERIVATIVES)
+    F = rk4_step(f, 0.1, 2, ca.MX, midpoints=True)
+    X, U = ca.MX.sym("x", 50), ca.MX.sym("u", 30)
+    z = ca.vertcat(X, U)
+    J = ca.Function("J", [X, U], [ca.jacobian(F(X, U)[0], z, {"helper_options": {"max_num_dir": 80}})])
+    counts = {}
+    for k in range(J.n_instructions()):
+        node = J.instruction_MX(k)
+        if node.is_call():
+            inner = node.which_function()
+            for j in range(inner.n_instructions()):
+                call = inner.instruction_MX(j)
+                if call.is_call():
+                    name = call.which_function().name()
+                    counts[name] = counts.get(name, 0) + 1
+    f_calls = sum(1 for j in range(F.n_instructions()) if F.instruction_MX(j).is_call())
+    assert counts.get("jac_f") == f_calls == 9  # 2 substeps x 4 stages, and f at the end
+    x0, u0 = rng.standard_normal(50), rng.standard_normal(30)
+    jac = np.array(J(x0, u0))
+    eps = 1e-6
+    for col in rng.choice(80, 6, replace=False):
+        dz = np.zeros(80)
+        dz[col] = eps
+        up = np.array(F(x0 + dz[:50], u0 + dz[50:])[0]).ravel()
+        down = np.array(F(x0 - dz[:50], u0 - dz[50:])[0]).ravel()
+        np.testing.assert_allclose(jac[:, col], (up - down) / (2 * eps), rtol=1e-6, atol=1e-7)

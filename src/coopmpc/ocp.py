@@ -125,7 +125,10 @@ def rk4_step(
         xk, k1 = x_end, k1_end
     x_sub = ca.horzcat(*interior) if interior else sym.zeros(x.shape[0], 0)
     names = ["x", "u"] + [f.name_in(k) for k in range(2, f.n_in())]
-    F = ca.Function("F", [x, u, *extra], [xk, x_sub], names, ["x_next", "x_sub"])
+    # its derivative in one sweep of its inputs' directions: each sweep evaluates f's
+    # Jacobian anew at every stage (the 8-agent team's 69 directions took two)
+    sweep = one_sweep(sum(a.shape[0] for a in (x, u, *extra))) if sym is ca.MX else {}
+    F = ca.Function("F", [x, u, *extra], [xk, x_sub], names, ["x_next", "x_sub"], sweep)
     if sensitivities == "exact":
         return F
     jac = frozen_sensitivities(f, F, dt, substeps, midpoints)
