@@ -44,8 +44,8 @@ faster with ``-O1`` at about the same speed, so sources above ``LARGE_SOURCE_MB`
 the default flags are asked for.
 
 If no compiler is found, or generating or compiling fails, or the source is larger than
-``$COOPMPC_COMPILE_MAX_MB`` (default 40 MB: at ``-O1`` gcc takes 7-12 s and 0.1 GB of memory per
-MB), a :class:`CompileWarning` is emitted and the original ``fn`` is returned, so the caller still
+``$COOPMPC_COMPILE_MAX_MB`` (default 40 MB: at ``-O1`` gcc takes 7-27 s per MB, more the larger the source, and
+0.1 GB of memory per MB), a :class:`CompileWarning` is emitted and the original ``fn`` is returned, so the caller still
 runs (in CasADi's virtual machine, just slower).  A function whose instructions alone bound its
 source above the limit (:func:`least_source_megabytes`) is not even generated, nor looked up in
 the cache (a library compiled under a raised limit is found only under that limit): a large
@@ -284,7 +284,7 @@ def _too_large(name: str, megabytes: float, limit: float, bounded: bool) -> None
     why = "bounded from its instructions, not generated; " if bounded else ""
     _warn(
         f"not compiling CasADi function {name!r}: its C source is {how}{megabytes:.3g} MB, above the limit "
-        f"of {limit:g} MB ({why}gcc at -O1 needs 7-12 s and 0.1 GB of memory per MB); CasADi's "
+        f"of {limit:g} MB ({why}gcc at -O1 needs 7-27 s and 0.1 GB of memory per MB); CasADi's "
         "virtual machine evaluates it instead. Set COOPMPC_COMPILE_MAX_MB above it to compile it anyway "
         "(and keep it set in the runs that are to use the compiled code)"
     )

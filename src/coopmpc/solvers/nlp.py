@@ -257,7 +257,7 @@ class IpoptBackend(NlpsolBackend):
         (``compile``, ``wait_for_compiler``): built at the first solve that needs it (or by
         :meth:`prebuild`), its oracles other than the Hessian are the back-end's own (cache
         hits). The Hessian, 15-19 MB of C for the paper teams (33-51 MB with spheres), compiles
-        at -O1 in 2-10 min, in the background unless told to wait, while CasADi's virtual
+        at -O1 in 2-23 min, in the background unless told to wait, while CasADi's virtual
         machine solves (9.5x slower: 180 against 19 ms per evaluation on paper-2). A larger
         team's Hessian (570-700 MB) stays in the virtual machine: its build takes 11-85 s and
         up to 6.5 GB of memory (tiago-3-table), then seconds per iteration (docs/solvers.md)."""
