@@ -155,7 +155,7 @@ def test_a_local_campaign_compiles_once_records_every_case_and_resumes(tmp_path,
     compiled = record["sessions"][0]["warm_up"][0]["compiled"]
     assert len(compiled) == len(set(compiled))  # each function once, before the cases:
     assert {"coopmpc_lin", "coopmpc_res", "nlp_jac_g", "nlp_g"} <= set(compiled)  # rti's and its rescue's
-    assert "nlp_hess_l" in compiled  # and the rescue's exact-Hessian retry
+    assert "nlp_hess_l" not in compiled  # not the rescue's exact-Hessian retry: a case that needs it
     assert "stop_interval" in compiled  # and the controller's own: the error margin's prediction
     # the cases load rti's two functions (its rescue only when a sample needs it), compiling nothing
     assert list(table["compiles"][:2]) == [0, 0] and all(table["cache_hits"][:2] >= 2)

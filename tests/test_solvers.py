@@ -251,21 +251,6 @@ def test_the_exact_hessian_retry_is_compiled_as_its_back_end(monkeypatch, compil
     assert backend.exact_hessian().options["compile"] is True
 
 
-def test_prebuild_builds_the_rescue_and_its_exact_hessian_retry():
-    """What a campaign builds before its cases: ``rti``'s IPOPT rescue and that rescue's
-    exact-Hessian retry (whose Hessian would otherwise compile inside a case); an IPOPT
-    without the retry builds nothing more."""
-    from coopmpc.solvers import prebuild
-
-    ocp = case("paper-1").ocp()
-    rti = make_backend("rti", ocp)
-    prebuild(rti)
-    assert rti._rescue is not None and rti._rescue._exact is not None
-    alone = make_backend("ipopt", ocp, {"exact_hessian_retry": False})
-    prebuild(alone)
-    assert alone._exact is None
-
-
 def test_rti_cold_start_cut_by_its_time_limit_goes_on_at_the_next_sample(monkeypatch):
     """paper-1's cold start (19 SQP iterations), on a clock that advances one unit per reading
     and a time limit of 5 units (5 SQP iterations): each call ends at the limit, and the next

@@ -11,9 +11,10 @@ scheduler. Each task runs its closed loop in a process of its own (:func:`execut
 so a case that crashes, hangs past ``case_time_limit`` or is invalid is recorded with its
 reason and the others go on; the tasks of a worker that dies are run again by Dask.
 
-Before the cases start, the solver of every distinct team structure is built once in
-this process (:func:`warm_up`), so its code is compiled once into the cache and the
-workers load it from there; each row counts the compiles its case did (0 expected).
+Before the cases start, the solver of every distinct team structure is built once in this process
+(:func:`warm_up`), so its code is compiled once into the cache and the workers load it from there;
+each row counts the compiles its case did (0 expected, but for IPOPT's exact-Hessian retry, compiled
+by the first case that needs it).
 
 The campaign folder holds ``campaign.json`` (the spec and each session), ``cases/<id>.json``
 (one row per finished case, written as it arrives: a stopped campaign loses nothing and

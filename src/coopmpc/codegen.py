@@ -44,13 +44,13 @@ faster with ``-O1`` at about the same speed, so sources above ``LARGE_SOURCE_MB`
 the default flags are asked for.
 
 If no compiler is found, or generating or compiling fails, or the source is larger than
-``$COOPMPC_COMPILE_MAX_MB`` (default 40 MB: at ``-O1`` gcc takes 7-27 s per MB, more the larger the source, and
-0.1 GB of memory per MB), a :class:`CompileWarning` is emitted and the original ``fn`` is returned, so the caller still
-runs (in CasADi's virtual machine, just slower).  A function whose instructions alone bound its
-source above the limit (:func:`least_source_megabytes`) is not even generated, nor looked up in
-the cache (a library compiled under a raised limit is found only under that limit): a large
-team's exact Hessian of the Lagrangian is 570-700 MB of C, a minute and a half of generating to
-throw away.
+``$COOPMPC_COMPILE_MAX_MB`` (default 40 MB: at ``-O1`` gcc takes 7-27 s per MB, more the larger the
+source, and 0.1 GB of memory per MB), a :class:`CompileWarning` is emitted and the original ``fn``
+is returned, so the caller still runs (in CasADi's virtual machine, just slower). A function whose
+instructions alone bound its source above the limit (:func:`least_source_megabytes`) is not even
+generated, nor looked up in the cache (a library compiled under a raised limit is found only under
+that limit): a large team's exact Hessian of the Lagrangian is 570-700 MB of C, a minute and a half
+of generating to throw away.
 
 Derivatives
 -----------

@@ -113,15 +113,16 @@ class Backend(Protocol):
 
 def prebuild(backend: Backend) -> None:
     """Build (and compile) now whatever the back-end would build at the first sample needing
-    it (its optional ``prebuild()``: ``rti``'s IPOPT rescue, IPOPT's exact-Hessian retry, and
-    theirs in turn), and wait for what it compiles in the background: before a campaign's cases."""
+    it (its optional ``prebuild()``, e.g. ``rti``'s IPOPT rescue), and wait for what it compiles
+    in the background: before a campaign's cases. IPOPT's exact-Hessian retry is left to the
+    first case that needs it: its Hessian is 15-51 MB of C even for one interval (2-23 min of
+    compiling), which a campaign whose solves all succeed should not pay."""
     build_rest = getattr(backend, "prebuild", None)
     rest = build_rest() if build_rest is not None else None
-    if rest is not None:
-        prebuild(rest)
-    wait = getattr(backend, "wait_for_compiler", None)
-    if wait is not None:
-        wait()
+    for part in (backend, rest):
+        wait = getattr(part, "wait_for_compiler", None)
+        if wait is not None:
+            wait()
 
 
 def compiling(backend: Backend) -> bool:

@@ -254,13 +254,13 @@ class IpoptBackend(NlpsolBackend):
 
     def exact_hessian(self) -> IpoptBackend:
         """This back-end on the exact Hessian of the Lagrangian, compiled as the back-end is
-        (``compile``, ``wait_for_compiler``): built at the first solve that needs it (or by
-        :meth:`prebuild`), its oracles other than the Hessian are the back-end's own (cache
-        hits). The Hessian, 15-19 MB of C for the paper teams (33-51 MB with spheres), compiles
-        at -O1 in 2-23 min, in the background unless told to wait, while CasADi's virtual
-        machine solves (9.5x slower: 180 against 19 ms per evaluation on paper-2). A larger
-        team's Hessian (570-700 MB) stays in the virtual machine: its build takes 11-85 s and
-        up to 6.5 GB of memory (tiago-3-table), then seconds per iteration (docs/solvers.md)."""
+        (``compile``, ``wait_for_compiler``): built at the first solve that needs it, its oracles
+        other than the Hessian are the back-end's own (cache hits). The Hessian, 15-19 MB of C for
+        the paper teams (33-51 MB with spheres), compiles at -O1 in 2-23 min, in the background
+        unless told to wait, while CasADi's virtual machine solves (9.5x slower: 180 against 19 ms
+        per evaluation on paper-2). A larger team's Hessian (570-700 MB) stays in the virtual
+        machine: its build takes 11-85 s and up to 6.5 GB of memory (tiago-3-table), then seconds
+        per iteration (docs/solvers.md)."""
         if self._exact is None:
             options = {
                 **self.given,
@@ -269,12 +269,6 @@ class IpoptBackend(NlpsolBackend):
             }
             self._exact = IpoptBackend(self.ocp, options, self.time_limit)
         return self._exact
-
-    def prebuild(self) -> IpoptBackend | None:
-        """Build now what the first solve without a solution would: the exact-Hessian retry
-        (when it is on), so that a campaign compiles its Hessian before its cases start.
-        Returns it (None without the retry)."""
-        return self.exact_hessian() if self.retry else None
 
     def solve(self, x0: np.ndarray, w_guess: np.ndarray, lam_guess: np.ndarray | None) -> Solution:
         """One solve to convergence on the L-BFGS Hessian; one that ends without a solution
