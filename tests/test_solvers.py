@@ -227,6 +227,20 @@ def test_ipopt_retries_on_the_exact_hessian_where_l_bfgs_ends_without_a_solution
     assert not make_backend("ipopt", ocp, {}, time_limit=1.0).retry  # default: off under a time limit
 
 
+def test_a_solve_cut_by_a_signal_is_not_retried_on_the_exact_hessian(monkeypatch):
+    """IPOPT returns from a Ctrl-C as from a failure; with the run stopping, the retry is not
+    built (nor its Hessian compiled): the failed solve is returned as it is."""
+    from coopmpc import interrupts
+
+    sc = case("paper-2")
+    ocp = sc.ocp()
+    limited = make_backend("ipopt", ocp, {"ipopt.max_iter": 5})
+    monkeypatch.setattr(interrupts, "received", lambda: 2)  # SIGINT arrived
+    sol = limited.solve(sc.x0, ocp.initial_guess(sc.x0), None)
+    assert not sol.success and sol.status == "Maximum_Iterations_Exceeded"
+    assert limited._exact is None
+
+
 @pytest.mark.parametrize("compiled", [True, False], ids=["compile", "vm"])
 def test_the_exact_hessian_retry_is_compiled_as_its_back_end(monkeypatch, compiled):
     """The retry's back-end compiles as the L-BFGS one does (the same oracles, so cache hits,

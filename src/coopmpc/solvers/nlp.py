@@ -18,6 +18,7 @@ import casadi as ca
 import numpy as np
 from pydantic import ConfigDict, Field, model_validator
 
+from coopmpc import interrupts
 from coopmpc.codegen import (
     compile_functions,
     resolved,
@@ -274,12 +275,16 @@ class IpoptBackend(NlpsolBackend):
         """One solve to convergence on the L-BFGS Hessian; one that ends without a solution
         (neither a success nor softened: the iteration limit, a restoration failure, an
         evaluation error) is solved again from the same warm start on the exact Hessian, unless
-        it ran out of its wall time. The quasi-Newton steps can stall where the constraints'
-        curvature decides, near a singularity or a bound the plan meets at a corner: on random
-        paper-2 scenes the IPOPT rescue of ``rti`` ended at its iteration limit in states where
-        the exact Hessian solved the softened OCP with zero slack in 24-36 iterations (docs/safety.md)."""
+        it ran out of its wall time or a signal stopping the run cut it (IPOPT returns from a
+        Ctrl-C as from a failure; a retry then would build, and compile, the exact Hessian).
+        The quasi-Newton steps can stall where the constraints' curvature decides, near a
+        singularity or a bound the plan meets at a corner: on random paper-2 scenes the IPOPT
+        rescue of ``rti`` ended at its iteration limit in states where the exact Hessian solved
+        the softened OCP with zero slack in 24-36 iterations (docs/safety.md)."""
         sol = super().solve(x0, w_guess, lam_guess)
         if sol.success or sol.softened or not self.retry or sol.status == "Maximum_WallTime_Exceeded":
+            return sol
+        if interrupts.received() is not None:  # cut by Ctrl-C or SIGTERM: the run is stopping
             return sol
         retry = self.exact_hessian().solve(x0, w_guess, lam_guess)
         retry.status = f"{sol.status} on L-BFGS, then on the exact Hessian: {retry.status}"
