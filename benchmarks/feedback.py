@@ -25,7 +25,7 @@ from collections.abc import Callable
 import numpy as np
 
 import coopmpc
-from coopmpc.bench import team_scenario
+from coopmpc.bench import benchmark_scenario
 from coopmpc.cli import key_value_pairs
 from coopmpc.controller import Controller, PredictionErrorMargin
 from coopmpc.ocp import OptimalControlProblem
@@ -65,17 +65,10 @@ def timed(times: list[float], method: Callable) -> Callable:
     return wrapper
 
 
-def scenario_named(name: str) -> coopmpc.Scenario:
-    """A built-in scenario or file, or ``team-N``: the N-agent team of the scaling study."""
-    if name.startswith("team-") and name[5:].isdigit():
-        return team_scenario(int(name[5:]))
-    return coopmpc.load_scenario(name)
-
-
 def run(scenario: str, seconds: float, options: dict | None = None) -> dict[str, float]:
     """Median microseconds of each part and of both phases over the loop of ``seconds``, ``rti``
     with ``options`` over its defaults."""
-    problem = coopmpc.build(scenario_named(scenario))
+    problem = coopmpc.build(benchmark_scenario(scenario))
     ocp = problem.ocp()
     controller = Controller(ocp, make_backend("rti", ocp, {**(options or {}), "wait_for_compiler": True}))
     controller.wait_for_compiler()

@@ -1,4 +1,5 @@
-"""Helpers shared by the test modules: paper constants, consistent states, matrix checks."""
+"""Helpers shared by the test modules: paper constants, consistent states, matrix checks,
+calls counted through CasADi functions."""
 
 from __future__ import annotations
 
@@ -132,3 +133,18 @@ def assert_drawn_and_reported(result, folder) -> None:
         assert image.n_frames == len(frame_indices(result.t, 4, 1.0))
     page = run_report(folder, animation="gif").read_text()
     assert 'id="animation"' in page and "data:image/gif;base64," in page and result.meta["name"] in page
+
+
+def calls_of(fn) -> dict[str, int]:
+    """How often each function is called in one evaluation of the MX function fn, through its calls."""
+    counts: dict[str, int] = {}
+    if fn.is_a("SXFunction"):
+        return counts
+    for k in range(fn.n_instructions()):
+        node = fn.instruction_MX(k)
+        if node.is_call():
+            called = node.which_function()
+            counts[called.name()] = counts.get(called.name(), 0) + 1
+            for name, n in calls_of(called).items():
+                counts[name] = counts.get(name, 0) + n
+    return counts

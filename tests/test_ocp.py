@@ -8,10 +8,10 @@ import casadi as ca
 import numpy as np
 import pytest
 import scipy.linalg
-from helpers import Case, case
+from helpers import Case, calls_of, case
 
 from coopmpc.constraints import COLLISION_KINDS
-from coopmpc.ocp import linearisation, minimal_coordinates, rk4_step
+from coopmpc.ocp import linearisation, minimal_coordinates, one_sweep, rk4_step
 from coopmpc.simulation import Plant
 from coopmpc.solvers import make_backend
 
@@ -385,19 +385,8 @@ def test_the_rk4_steps_derivative_evaluates_fs_jacobian_once_per_stage():
     F = rk4_step(f, 0.1, 2, ca.MX, midpoints=True)
     X, U = ca.MX.sym("x", 50), ca.MX.sym("u", 30)
     z = ca.vertcat(X, U)
-    J = ca.Function("J", [X, U], [ca.jacobian(F(X, U)[0], z, {"helper_options": {"max_num_dir": 80}})])
-    counts = {}
-    for k in range(J.n_instructions()):
-        node = J.instruction_MX(k)
-        if node.is_call():
-            inner = node.which_function()
-            for j in range(inner.n_instructions()):
-                call = inner.instruction_MX(j)
-                if call.is_call():
-                    name = call.which_function().name()
-                    counts[name] = counts.get(name, 0) + 1
-    f_calls = sum(1 for j in range(F.n_instructions()) if F.instruction_MX(j).is_call())
-    assert counts.get("jac_f") == f_calls == 9  # 2 substeps x 4 stages, and f at the end
+    J = ca.Function("J", [X, U], [ca.jacobian(F(X, U)[0], z, {"helper_options": one_sweep(80)})])
+    assert calls_of(J).get("jac_f") == calls_of(F)["f"] == 9  # 2 substeps x 4 stages, and f at the end
     x0, u0 = rng.standard_normal(50), rng.standard_normal(30)
     jac = np.array(J(x0, u0))
     eps = 1e-6

@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from helpers import case
+from helpers import calls_of, case
 
 from coopmpc import codegen
 from coopmpc.ocp import OptimalControlProblem
@@ -322,21 +322,6 @@ def test_rti_with_frozen_sensitivities_steps_on_them_and_keeps_the_constraints()
     m = compute_metrics(result)
     assert m.fallbacks == 0 and m.violation_points == 0 and m.u_bound_violations == 0
     assert np.all(result.iterations[1:] >= 1) and np.median(result.iterations[1:]) == 1
-
-
-def calls_of(fn) -> dict[str, int]:
-    """How often each function is called in one evaluation of the MX function fn, through its calls."""
-    counts: dict[str, int] = {}
-    if fn.is_a("SXFunction"):
-        return counts
-    for k in range(fn.n_instructions()):
-        node = fn.instruction_MX(k)
-        if node.is_call():
-            called = node.which_function()
-            counts[called.name()] = counts.get(called.name(), 0) + 1
-            for name, n in calls_of(called).items():
-                counts[name] = counts.get(name, 0) + n
-    return counts
 
 
 def test_the_constraint_jacobian_evaluates_each_calls_derivative_once(rng):

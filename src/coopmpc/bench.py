@@ -139,7 +139,7 @@ def run_benchmark(
         if unknown:
             raise ValueError(f"no {what} {unknown}: choose from {sorted(known)}")
     for name in scenarios:
-        loaded = load_scenario(name)
+        loaded = benchmark_scenario(name)
         for collision, param, soft, plant, estimate, *turned in itertools.product(
             collisions or [None],
             parametric or [None],
@@ -267,7 +267,12 @@ def format_table(rows: list[dict]) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The benchmark's command-line arguments (shared by ``coopmpc bench`` and benchmarks/run.py)."""
-    parser.add_argument("scenarios", nargs="*", default=["paper-1", "paper-2"])
+    parser.add_argument(
+        "scenarios",
+        nargs="*",
+        default=["paper-1", "paper-2"],
+        help="built-in names, scenario files, or team-N (the N-agent team of the scaling study)",
+    )
     parser.add_argument("--solvers", nargs="+", default=["ipopt"])
     variants = (  # each: the values to compare, one row per value
         ("--collision", ["exact", "conservative"], "collision formulations (default: each scenario's own)"),
@@ -369,6 +374,13 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def benchmark_scenario(name: str) -> Scenario:
+    """A built-in scenario or a file by its name, or ``team-N``: :func:`team_scenario` of N agents."""
+    if name.startswith("team-") and name[5:].isdigit():
+        return team_scenario(int(name[5:]))
+    return load_scenario(name)
 
 
 def team_scenario(n_agents: int, intervals: int | None = None) -> Scenario:

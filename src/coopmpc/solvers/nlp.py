@@ -282,9 +282,9 @@ class IpoptBackend(NlpsolBackend):
         rescue of ``rti`` ended at its iteration limit in states where the exact Hessian solved
         the softened OCP with zero slack in 24-36 iterations (docs/safety.md)."""
         sol = super().solve(x0, w_guess, lam_guess)
-        if sol.success or sol.softened or not self.retry or sol.status == "Maximum_WallTime_Exceeded":
-            return sol
-        if interrupts.received() is not None:  # cut by Ctrl-C or SIGTERM: the run is stopping
+        ended = sol.success or sol.softened or sol.status == "Maximum_WallTime_Exceeded"
+        stopping = interrupts.received() is not None  # cut by Ctrl-C or SIGTERM: the run is stopping
+        if ended or stopping or not self.retry:
             return sol
         retry = self.exact_hessian().solve(x0, w_guess, lam_guess)
         retry.status = f"{sol.status} on L-BFGS, then on the exact Hessian: {retry.status}"
